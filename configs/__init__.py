@@ -1,0 +1,1 @@
+"""Named presets (fast, default, quality): YAML files of {section: {field: value}}."""

@@ -1,0 +1,3 @@
+# Preset "quality": values over each stage config's defaults (the defaults are the "default" preset).
+# Sections are "run" and the stage names; `pipeline config --preset quality` lists every field.
+run: {}

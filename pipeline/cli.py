@@ -1,0 +1,258 @@
+"""The `pipeline` command line. Exit codes: 0 success, 1 a stage failed, 2 bad input or usage."""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .config import describe_fields, load_config_file, parse_set_overrides, resolve_config
+from .errors import PipelineError, StageFailed, UsageError
+from .fsutil import atomic_write_json
+from .manifest import load_manifest
+from .registry import Registry, default_registry
+from .runner import Console, Runner, default_work_dir, raise_for_failures, read_json
+
+RUN_OPTIONS_FILE = "run_options.json"
+
+
+@dataclass
+class AppState:
+    registry: Registry | None = None
+    debug: bool = False
+
+    def get_registry(self) -> Registry:
+        if self.registry is None:
+            self.registry = default_registry()
+        return self.registry
+
+
+def _debug_option(f):
+    def mark(ctx: click.Context, _param, value):
+        if value:
+            ctx.find_object(AppState).debug = True
+        return value
+
+    return click.option("--debug", is_flag=True, expose_value=False, callback=mark, is_eager=True,
+                        help="Show tracebacks on errors.")(f)
+
+
+def _config_options(f):
+    f = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                     help="Override one config field, e.g. --set run.threads=2 (repeatable).")(f)
+    f = click.option("--config", "config_file", type=click.Path(path_type=Path),
+                     help="YAML file of {section: {field: value}} applied over the preset.")(f)
+    f = click.option("--preset", default=None, help="Named preset from configs/ (fast, default, quality).")(f)
+    return f
+
+
+def _work_option(f):
+    return click.option("--work", "work_dir", type=click.Path(path_type=Path), default=None,
+                        help="Work directory (default: CAPTURE/.pipeline).")(f)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="pipeline")
+@_debug_option
+def cli() -> None:
+    """Light-stage garment capture to calibrated cameras, mesh, normals and a relightable NeRF."""
+
+
+def _load(state: AppState, capture_dir: Path, work_dir: Path | None, preset: str | None,
+          config_file: Path | None, overrides: tuple[str, ...], explicit: bool = False,
+          console: Console | None = None) -> tuple[Runner, dict]:
+    """The runner for a capture with its resolved config, and the config options used.
+
+    Without any config option and unless `explicit`, the options of the last run are reused, so
+    that `status` and `report` describe what `run` produced."""
+    registry = state.get_registry()
+    capture = load_manifest(capture_dir)
+    work = work_dir or default_work_dir(capture_dir)
+    options = {"preset": preset, "config": str(config_file.resolve()) if config_file else None,
+               "set": list(overrides)}
+    saved_path = work / RUN_OPTIONS_FILE
+    if not explicit and preset is None and config_file is None and not overrides:
+        saved = read_json(saved_path)
+        if isinstance(saved, dict):  # status/report follow the settings of the last run
+            options = {"preset": saved.get("preset"), "config": saved.get("config"), "set": saved.get("set", [])}
+    layers = []
+    if options["preset"] or registry.presets_dir is not None:
+        name = options["preset"] or "default"
+        path = registry.preset_path(name)
+        layers.append((f"preset {name} ({path})", load_config_file(path, str(path))))
+    if options["config"]:
+        path = Path(options["config"])
+        if not path.is_file():
+            raise UsageError(f"--config {path}: file not found")
+        layers.append((f"config file {path}", load_config_file(path, str(path))))
+    if options["set"]:
+        layers.append(("--set", parse_set_overrides(options["set"])))
+    config = resolve_config(registry.section_classes(), layers)
+    return Runner(capture, config, registry, work, console), options
+
+
+def _names(registry: Registry, values: tuple[str, ...], option: str) -> list[str] | None:
+    names = [n for v in values for n in registry.resolve_names(v, option)]
+    return names or None
+
+
+@cli.command()
+@click.argument("capture_dir", metavar="CAPTURE", type=click.Path(path_type=Path))
+@_work_option
+@_config_options
+@click.option("--only", "only", multiple=True, metavar="STAGE,...", help="Run only these stages.")
+@click.option("--from", "from_stage", multiple=True, metavar="STAGE", help="Re-run this stage and all downstream.")
+@click.option("--force", multiple=True, metavar="STAGE,...", help="Re-run these stages even if cached.")
+@click.option("--dry-run", is_flag=True, help="Print the plan (and why) without running anything.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object with each stage's outcome.")
+@click.option("--wait", "wait_s", type=float, default=0.0, metavar="SECONDS",
+              help="Wait this long for another run holding the work dir (default: fail at once).")
+@_debug_option
+@click.pass_obj
+def run(state: AppState, capture_dir, work_dir, preset, config_file, overrides, only, from_stage, force,
+        dry_run, as_json, wait_s) -> None:
+    """Run every stage that is not up to date."""
+    console = Console()
+    runner, options = _load(state, capture_dir, work_dir, preset, config_file, overrides, explicit=True,
+                            console=console)
+    registry = runner.registry
+    only_names = _names(registry, only, "--only")
+    from_names = _names(registry, from_stage, "--from")
+    force_names = _names(registry, force, "--force")
+    if only_names and from_names:
+        raise UsageError("--only and --from cannot be combined; use --only with --force instead")
+    if dry_run:
+        plan = runner.plan(only_names, from_names, force_names)
+        if as_json:
+            click.echo(json.dumps({"dry_run": True, "stages": {
+                p.name: {"status": p.action, "reason": p.reason, "key": p.key} for p in plan}}, indent=2))
+        else:
+            click.echo(f"plan for {runner.capture.manifest.name} (work dir {runner.store.root}):")
+            for p in plan:
+                verb = {"run": "would run", "cached": "cached", "skipped": "skip"}[p.action]
+                click.echo(f"  {p.name:<12} {verb:<10} {p.reason}")
+            if not plan:
+                click.echo("  (no stages are installed)")
+        return
+    if not registry.stages:
+        console.line("no stages are installed; nothing to run")
+    runner.store.root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(runner.store.root / RUN_OPTIONS_FILE, options)
+    summary = runner.run(only_names, from_names, force_names, wait_s=wait_s)
+    from .report import write_report
+
+    _, html_path = write_report(runner, runner.plan())
+    if as_json:
+        click.echo(json.dumps(summary.to_json(), indent=2))
+    else:
+        ran = sum(r.status == "ran" for r in summary.stages.values())
+        cached = sum(r.status == "cached" for r in summary.stages.values())
+        skipped = sum(r.status == "skipped" for r in summary.stages.values())
+        console.line(f"done: {ran} ran, {cached} cached, {skipped} skipped, {len(summary.failed)} failed; "
+                     f"report: {html_path}")
+    raise_for_failures(summary)
+
+
+@cli.command()
+@click.argument("capture_dir", metavar="CAPTURE", type=click.Path(path_type=Path))
+@_work_option
+@_config_options
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@_debug_option
+@click.pass_obj
+def status(state: AppState, capture_dir, work_dir, preset, config_file, overrides, as_json) -> None:
+    """Each stage: cached, stale (and why) or skipped (and why)."""
+    runner, _ = _load(state, capture_dir, work_dir, preset, config_file, overrides)
+    plan = runner.plan()
+    rows = {}
+    for p in plan:
+        state_name = {"run": "stale"}.get(p.action, p.action)
+        rows[p.name] = {"status": state_name, "reason": p.reason, "key": p.key,
+                        "reasons": p.stale_reasons if p.action == "run" else []}
+    if as_json:
+        click.echo(json.dumps({"stages": rows}, indent=2))
+        return
+    click.echo(f"{runner.capture.manifest.name} (work dir {runner.store.root})")
+    for name, row in rows.items():
+        click.echo(f"  {name:<12} {row['status']:<8} {row['reason']}")
+    if not rows:
+        click.echo("  (no stages are installed)")
+
+
+@cli.command()
+@click.argument("capture_dir", metavar="CAPTURE", type=click.Path(path_type=Path))
+@_work_option
+@_config_options
+@_debug_option
+@click.pass_obj
+def report(state: AppState, capture_dir, work_dir, preset, config_file, overrides) -> None:
+    """Write WORK/report/metrics.json and WORK/report/index.html."""
+    from .report import write_report
+
+    runner, _ = _load(state, capture_dir, work_dir, preset, config_file, overrides)
+    metrics_path, html_path = write_report(runner, runner.plan())
+    click.echo(f"wrote {html_path} and {metrics_path}")
+
+
+@cli.command("config")
+@click.option("--preset", default=None, help="Show the values of this preset.")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="And of this config file.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="And these overrides.")
+@_debug_option
+@click.pass_obj
+def config_command(state: AppState, preset, config_file, overrides) -> None:
+    """List every config field: value, type, whether it affects output, and what it does."""
+    registry = state.get_registry()
+    layers = []
+    if registry.presets_dir is not None:
+        path = registry.preset_path(preset or "default")
+        layers.append((f"preset {preset or 'default'}", load_config_file(path, str(path))))
+    if config_file:
+        layers.append((f"config file {config_file}", load_config_file(config_file, str(config_file))))
+    if overrides:
+        layers.append(("--set", parse_set_overrides(list(overrides))))
+    resolved = resolve_config(registry.section_classes(), layers)
+    for section, cls in registry.section_classes().items():
+        click.echo(f"{section}:")
+        for name, type_name, _default, affects, doc in describe_fields(cls):
+            value = getattr(resolved[section], name)
+            tag = "" if affects else "  [runtime: not in cache key]"
+            click.echo(f"  {name}: {json.dumps(value, default=str)}    # {type_name}. {doc}{tag}")
+
+
+def main(argv: list[str] | None = None, registry: Registry | None = None) -> int:
+    """Run the CLI and return its exit code; library code below never calls sys.exit."""
+    state = AppState(registry=registry)
+    try:
+        cli.main(args=argv, prog_name="pipeline", standalone_mode=False, obj=state)
+        return 0
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.ClickException as exc:
+        exc.show()
+        return exc.exit_code
+    except (click.exceptions.Abort, KeyboardInterrupt):  # click turns Ctrl-C into Abort
+        click.echo("interrupted: finished stages are kept; run again to continue", err=True)
+        return 130
+    except PipelineError as exc:
+        click.echo(f"error: {exc}", err=True)
+        if state.debug:
+            if isinstance(exc, StageFailed) and exc.traceback:
+                click.echo(exc.traceback, err=True)
+            else:
+                traceback.print_exc()
+        return exc.exit_code
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback with --debug
+        click.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
+        if state.debug:
+            traceback.print_exc()
+        return 1
+
+
+def entry() -> None:
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Synthetic light-stage garment captures with complete ground truth."""

@@ -1,0 +1,2 @@
+mesh:
+  factor: 1
