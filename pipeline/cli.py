@@ -199,6 +199,29 @@ def report(state: AppState, capture_dir, work_dir, preset, config_file, override
     click.echo(f"wrote {html_path} and {metrics_path}")
 
 
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--size", type=click.Choice(["tiny", "small", "full"]), default="tiny", show_default=True,
+              help="tiny: CI (8 cameras, 8 lights, 320x240); small: reference set; full: 48 cameras.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Another seed: another drape, fabrics, lights.")
+@click.option("--raw", is_flag=True, help="Write Bayer DNG files instead of PNG.")
+@click.option("--format", "image_format", type=click.Choice(["png16", "png8"]), default="png16", show_default=True,
+              help="png16: 16-bit linear; png8: 8-bit sRGB.")
+@_debug_option
+def sample(out: Path, size: str, seed: int, raw: bool, image_format: str) -> None:
+    """Render a synthetic light-stage capture with full ground truth into OUT."""
+    import time
+
+    from sample_data_gen import SampleError, generate
+
+    started = time.perf_counter()
+    try:
+        path = generate(out, size=size, seed=seed, raw=raw, image_format=image_format, progress=True)
+    except SampleError as exc:
+        raise UsageError(str(exc)) from None
+    click.echo(f"wrote {path} ({size}, seed {seed}) in {time.perf_counter() - started:.1f} s")
+
+
 @cli.command("config")
 @click.option("--preset", default=None, help="Show the values of this preset.")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), help="And of this config file.")

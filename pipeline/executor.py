@@ -9,6 +9,7 @@ run leaves no orphan that could publish into the cache behind the next run's bac
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import logging
 import multiprocessing
 import os
@@ -83,6 +84,7 @@ def _child_main(job: StageJob, conn, parent_pid: int) -> None:
     # Python-level prints too (sys.stdout may have been replaced, e.g. by a test harness).
     sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
     sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
+    faulthandler.enable(file=sys.stderr)  # a native crash's Python traceback goes to the log too
     root = logging.getLogger()
     for handler in list(root.handlers):
         root.removeHandler(handler)

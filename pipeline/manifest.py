@@ -185,9 +185,15 @@ class Board(_Model):
         return self
 
 
+Encoding = Literal["auto", "srgb", "linear"]
+"""How pixel values map to light: 'auto' reads 8-bit files as sRGB, 16-bit and float files as
+linear, and RAW/DNG files as the sensor's linear values."""
+
+
 class CalibrationShot(_Model):
     file: RelPath
     camera: Id
+    encoding: Encoding = "auto"
 
 
 class Material(_Model):
@@ -211,6 +217,7 @@ class Shot(_Model):
     camera: Id
     pattern: Id
     time: NonNegativeFloat | None = Field(default=None, description="seconds, for dynamic sequences")
+    encoding: Encoding = "auto"
 
 
 class Split(_Model):

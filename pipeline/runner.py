@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
@@ -216,7 +217,8 @@ class Runner:
         tmp = self.store.new_temp_dir(item.name, item.key)
         log_path = self.store.log_path(item.name, item.key)
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        log_path.write_text("")  # one log per attempt of this key
+        with open(log_path, "a") as log:  # attempts of one key append: a failure's log survives a retry
+            log.write(f"===== {time.strftime('%Y-%m-%d %H:%M:%S')} attempt (pid {os.getpid()}) =====\n")
         atomic_write_json(tmp / "config.json", {item.name: config_to_dict(cfg), "run": config_to_dict(self.config.run)})
         job = StageJob(stage=stage, capture=self.capture, config=cfg, run_config=self.config.run, out_dir=tmp,
                        upstream=upstream, log_path=log_path, declared_inputs=frozenset(item.inputs.files),

@@ -151,3 +151,20 @@ def test_manifest_error_names_file_and_field(tmp_path: Path, manifest: dict):
         load_manifest(root)
     assert info.value.field == "cameras[0].height"
     assert info.value.source.endswith("capture.yaml")
+
+
+def test_the_readme_example_manifest_is_valid(tmp_path: Path):
+    import yaml
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = readme.split("## Capture format", 1)[1].split("```yaml\n", 1)[1].split("```", 1)[0]
+    data = yaml.safe_load(block)
+    root = tmp_path / "readme_capture"
+    (root / "ground_truth").mkdir(parents=True)
+    write_capture(root, data)
+    (root / "masks").mkdir()
+    (root / "masks" / "cam00.png").write_bytes(b"mask")
+    (root / "capture.yaml").write_text(block)
+    capture = load_manifest(root)
+    assert capture.patterns["warm_key"].weights["L00"] == (1.0, 0.7, 0.4)
+    assert capture.cameras["cam00"].extrinsics.rotation_matrix()[0] == [1.0, 0.0, 0.0]

@@ -114,6 +114,8 @@ def test_a_crashing_stage_fails_alone(capture_dir, capsys):
     code = main(["run", str(capture_dir), "--set", "mesh.crash=true"], registry=toy_registry())
     err = capsys.readouterr().err
     assert code == 1 and "crashed with signal SIGSEGV" in err
+    log = Path(err.strip().splitlines()[-1].split("(log: ")[1].rstrip(")"))
+    assert "Segmentation fault" in log.read_text() and "misbehave" in log.read_text()
     stages = run_json(capture_dir, capsys=capsys)
     assert statuses(stages) == {"ingest": "cached", "calibrate": "cached", "mesh": "ran", "evaluate": "ran"}
 

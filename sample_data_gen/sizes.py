@@ -1,0 +1,48 @@
+"""Named capture sizes. `tiny` is for CI, `small` is the reference set for accuracy figures."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SizeSpec:
+    name: str
+    cameras: int
+    """Cameras in the rig (rings around the garment)."""
+    camera_rings: int
+    """Rings of cameras at different elevations."""
+    test_cameras: int
+    """Cameras held out of training (the first renders the dynamic-lighting sequence)."""
+    width: int
+    height: int
+    lights: int
+    """Lights on the dome; each gets a one-light-at-a-time (OLAT) shot."""
+    colour_patterns: int
+    """Coloured multi-light patterns; the last `test_colour_patterns` are test-only."""
+    test_colour_patterns: int
+    board_shots: int
+    """ChArUco board poses per camera."""
+    dynamic_frames: int
+    """Frames of the dynamic-lighting sequence (moving spot + colour sweep)."""
+    supersample: int
+    """Samples per pixel side for garment shots (anti-aliasing)."""
+    board_supersample: int
+    """Samples per pixel side for board shots (sub-pixel accurate corners)."""
+    mesh_u: int
+    """Garment mesh resolution around the body."""
+    mesh_v: int
+    """Garment mesh resolution from neckline to hem."""
+
+
+SIZES: dict[str, SizeSpec] = {
+    "tiny": SizeSpec("tiny", cameras=8, camera_rings=2, test_cameras=1, width=320, height=240, lights=8,
+                     colour_patterns=3, test_colour_patterns=1, board_shots=6, dynamic_frames=6,
+                     supersample=2, board_supersample=3, mesh_u=240, mesh_v=100),
+    "small": SizeSpec("small", cameras=16, camera_rings=2, test_cameras=2, width=512, height=384, lights=16,
+                      colour_patterns=4, test_colour_patterns=2, board_shots=10, dynamic_frames=24,
+                      supersample=2, board_supersample=4, mesh_u=400, mesh_v=160),
+    "full": SizeSpec("full", cameras=48, camera_rings=3, test_cameras=4, width=1024, height=768, lights=32,
+                     colour_patterns=6, test_colour_patterns=2, board_shots=12, dynamic_frames=48,
+                     supersample=2, board_supersample=4, mesh_u=720, mesh_v=300),
+}
