@@ -4,6 +4,10 @@ Why a child: native libraries (COLMAP, Open3D) write to file descriptors 1 and 2
 in a child both go to the stage's log file, a segfault fails only that stage, and the child's
 own peak memory is the stage's. The child dies with its parent (PR_SET_PDEATHSIG), so a killed
 run leaves no orphan that could publish into the cache behind the next run's back.
+
+Why spawn, not fork: a forked child inherits thread pools (OpenCV, OpenMP, torch) without their
+threads; cv2.setNumThreads then hangs for good (measured), and torch is not fork-safe either.
+A spawned child starts clean at the cost of one interpreter start-up (~0.2 s).
 """
 
 from __future__ import annotations
@@ -125,7 +129,7 @@ def _child_main(job: StageJob, conn, parent_pid: int) -> None:
 
 
 def run_stage_in_child(job: StageJob) -> StageOutcome:
-    context = multiprocessing.get_context("fork")
+    context = multiprocessing.get_context("spawn")
     receiver, sender = context.Pipe(duplex=False)
     process = context.Process(target=_child_main, args=(job, sender, os.getpid()),
                               name=f"stage-{job.stage.name}", daemon=True)

@@ -98,30 +98,47 @@ def random_board_pose(rng: np.random.Generator, cam: Camera, spec: BoardSpec, k:
 
 def render_board(cam: Camera, texture: BoardTexture, R_bc: np.ndarray, t_bc: np.ndarray, ss: int,
                  rng: np.random.Generator) -> np.ndarray:
-    """Linear radiance image (H, W, 3) of the board seen by `cam` (pose board→camera)."""
+    """Linear radiance image (H, W, 3) of the board seen by `cam` (pose board→camera).
+
+    Adaptive supersampling: one sample per pixel first; the pixels where the print changes
+    within a pixel's reach (edges of squares and markers, the sheet's border) get ss x ss
+    samples. Elsewhere the image is smooth (paper or ink under soft light), so one sample is exact
+    to the light's curvature."""
     h, w = cam.height, cam.width
+    gx, gy = rng.uniform(-0.25, 0.25, size=2)
     pixels = _board_pixels(cam, texture, R_bc, t_bc)
-    pix, origins, dirs = supersample_rays(cam, ss, pixels)
+    image = np.full(h * w, BACKGROUND)
+    centre = _board_radiance(cam, texture, R_bc, t_bc, 1, pixels, gx, gy)
+    image[pixels] = centre
+    grid = image.reshape(h, w).astype(np.float32)
+    spread = cv2.dilate(grid, np.ones((3, 3), np.uint8)) - cv2.erode(grid, np.ones((3, 3), np.uint8))
+    edges = np.flatnonzero(spread.reshape(-1) > 0.02)
+    if ss > 1 and len(edges):
+        image[edges] = _board_radiance(cam, texture, R_bc, t_bc, ss, edges, gx, gy)
+    return np.repeat(image.reshape(h, w)[..., None], 3, axis=2)
+
+
+def _board_radiance(cam: Camera, texture: BoardTexture, R_bc: np.ndarray, t_bc: np.ndarray, ss: int,
+                    pixels: np.ndarray, gx: float, gy: float) -> np.ndarray:
+    """Mean radiance of ss x ss samples in each of `pixels` (flat indices)."""
+    _, origins, dirs = supersample_rays(cam, ss, pixels)
     # Rays in the board frame: board point X_b maps to camera R_bc X_b + t_bc, world via cam.
     R_wb = cam.R.T @ R_bc
     t_wb = cam.R.T @ (t_bc - cam.t)
-    o_b = (origins - t_wb) @ R_wb
+    o_b = (cam.center - t_wb) @ R_wb  # every ray starts at the camera centre
     d_b = dirs @ R_wb
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = -o_b[:, 2] / d_b[:, 2]
+        s = -o_b[2] / d_b[:, 2]
     s = np.where(np.isfinite(s) & (s > 0), s, np.nan)
-    xb = o_b[:, 0] + s * d_b[:, 0]
-    yb = o_b[:, 1] + s * d_b[:, 1]
-    refl = texture.lookup(np.nan_to_num(xb, nan=-10.0), np.nan_to_num(yb, nan=-10.0))
+    xb = np.nan_to_num(o_b[0] + s * d_b[:, 0], nan=-10.0)
+    yb = np.nan_to_num(o_b[1] + s * d_b[:, 1], nan=-10.0)
+    refl = texture.lookup(xb, yb)
     # Uneven light: a soft gradient across the board and a cosine falloff with the view angle.
-    gx, gy = rng.uniform(-0.25, 0.25, size=2)
     bw, bh = texture.spec.size
-    light = 1.0 + gx * (np.nan_to_num(xb) / bw - 0.5) + gy * (np.nan_to_num(yb) / bh - 0.5)
+    light = 1.0 + gx * (xb / bw - 0.5) + gy * (yb / bh - 0.5)
     cos_view = np.abs(d_b[:, 2])
     radiance = np.where(np.isnan(refl), BACKGROUND, refl * light * (0.55 + 0.45 * cos_view))
-    image = np.full(h * w, BACKGROUND)
-    image[pixels] = radiance.reshape(len(pixels), ss * ss).mean(axis=1)
-    return np.repeat(image.reshape(h, w)[..., None], 3, axis=2)
+    return radiance.reshape(len(pixels), ss * ss).mean(axis=1)
 
 
 def _board_pixels(cam: Camera, texture: BoardTexture, R_bc: np.ndarray, t_bc: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -153,16 +154,16 @@ def _shot_rng(seed: int, *indices: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), *indices]))
 
 
-def _write_image(path: Path, linear: np.ndarray, image_format: str, raw: bool) -> str:
+def _write_image(writer: ThreadPoolExecutor, pending: list, path: Path, linear: np.ndarray, image_format: str,
+                 raw: bool) -> str:
+    """Encode and write in a background thread (PNG/DNG encoding releases the GIL)."""
     if raw:
-        path = path.with_suffix(".dng")
-        write_dng(path, linear)
+        path, write = path.with_suffix(".dng"), write_dng
     elif image_format == "png8":
-        path = path.with_suffix(".png")
-        write_png8_srgb(path, linear)
+        path, write = path.with_suffix(".png"), write_png8_srgb
     else:
-        path = path.with_suffix(".png")
-        write_png16_linear(path, linear)
+        path, write = path.with_suffix(".png"), write_png16_linear
+    pending.append(writer.submit(write, path, linear))
     return path.name
 
 
@@ -199,6 +200,8 @@ def generate(out_dir: Path | str, size: str = "tiny", seed: int = 0, raw: bool =
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    writer = ThreadPoolExecutor(max_workers=2)
+    pending: list = []
     try:
         manifest_shots, calibration = [], []
         cam_index = {cam.id: i for i, cam in enumerate(scene.cameras)}
@@ -218,7 +221,7 @@ def generate(out_dir: Path | str, size: str = "tiny", seed: int = 0, raw: bool =
             for pattern_id in shot_patterns:
                 clean = view.pattern(scene.patterns[pattern_id]) * exposure
                 noisy = scene.sensor.capture(clean, _shot_rng(seed, 1, cam_index[cam.id], pattern_index[pattern_id]))
-                name = _write_image(tmp / "images" / cam.id / pattern_id, noisy, image_format, raw)
+                name = _write_image(writer, pending, tmp / "images" / cam.id / pattern_id, noisy, image_format, raw)
                 shot = {"file": f"images/{cam.id}/{name}", "camera": cam.id, "pattern": pattern_id}
                 if pattern_id in times:
                     shot["time"] = times[pattern_id]
@@ -230,9 +233,13 @@ def generate(out_dir: Path | str, size: str = "tiny", seed: int = 0, raw: bool =
                 light_rng = _shot_rng(seed, 2, cam_index[cam.id], k)
                 clean = render_board(cam, texture, R_bc, t_bc, spec.board_supersample, light_rng)
                 noisy = scene.sensor.capture(clean * 0.9, _shot_rng(seed, 3, cam_index[cam.id], k))
-                name = _write_image(tmp / "calibration" / cam.id / f"board_{k:02d}", noisy, image_format, raw)
+                name = _write_image(writer, pending, tmp / "calibration" / cam.id / f"board_{k:02d}", noisy,
+                                    image_format, raw)
                 calibration.append({"file": f"calibration/{cam.id}/{name}", "camera": cam.id})
             bar.update(1)
+            for future in pending:  # surface write errors; keeps at most one camera in flight
+                future.result()
+            pending.clear()
         bar.close()
         for fabric in scene.model.fabrics:
             write_png8_srgb(tmp / "swatches" / f"{fabric.name}.png", render_swatch(fabric))
@@ -245,8 +252,10 @@ def generate(out_dir: Path | str, size: str = "tiny", seed: int = 0, raw: bool =
             out.rmdir()
         os.rename(tmp, out)
     except BaseException:
+        writer.shutdown(wait=True, cancel_futures=True)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    writer.shutdown(wait=True)
     return out
 
 

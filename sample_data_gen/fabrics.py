@@ -138,9 +138,11 @@ def appearance(fabric: Fabric, s: np.ndarray, t: np.ndarray, seam_d: np.ndarray,
     sheen = np.zeros((n, 3))
     dh_ds = np.zeros(n)
     dh_dt = np.zeros(n)
-    # Two-tone print (large-scale texture that feature matchers can lock on to).
-    prt = noise.fractal(s / 35.0, t / 35.0)
-    print_mask = np.clip((prt - 0.55) * 12.0, 0.0, 1.0)
+    # Two-tone print at two scales (blobs of 1–4 cm with crisp edges): the texture that feature
+    # matchers lock on to, as on a printed fabric.
+    coarse = noise.fractal(s / 35.0, t / 35.0)
+    fine = noise.fractal(s / 14.0 + 91.0, t / 14.0 - 37.0)
+    print_mask = np.clip(np.maximum((coarse - 0.56) * 14.0, (fine - 0.6) * 14.0), 0.0, 1.0)
     mottle = 0.85 + 0.3 * noise.fractal(s / 9.0 + 50, t / 9.0 + 50)
     if fabric.kind == "cotton":
         weave = 0.5 + 0.5 * np.sin(2 * np.pi * s / 1.1) * np.sin(2 * np.pi * t / 1.1)

@@ -91,6 +91,26 @@ def pixel_rays(cam: Camera, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray,
     return origins, d_world
 
 
+_LENS_GRIDS: dict = {}
+
+
+def _lens_grid(cam: Camera):
+    """Undistorted normalised coordinates and inverse lens Jacobian at every pixel centre of a
+    camera, computed once per camera (every render of that camera reuses them)."""
+    key = (cam.id, cam.width, cam.height, cam.K.tobytes(), cam.dist.tobytes())
+    grid = _LENS_GRIDS.get(key)
+    if grid is None:
+        pixels = np.arange(cam.width * cam.height)
+        xd = ((pixels % cam.width) - cam.K[0, 2]) / cam.K[0, 0]
+        yd = ((pixels // cam.width) - cam.K[1, 2]) / cam.K[1, 1]
+        x, y, jac = undistort_normalized(xd, yd, cam.dist, jacobian=True)
+        grid = (x, y, *jac)
+        if len(_LENS_GRIDS) > 64:
+            _LENS_GRIDS.clear()
+        _LENS_GRIDS[key] = grid
+    return grid
+
+
 def supersample_rays(cam: Camera, ss: int, pixels: np.ndarray | None = None):
     """Rays of an ss x ss stratified grid in each pixel (all pixels, or the flat indices given).
 
@@ -98,17 +118,17 @@ def supersample_rays(cam: Camera, ss: int, pixels: np.ndarray | None = None):
     inverse Jacobian (error ~1e-8 px, the distortion's curvature over half a pixel)."""
     if pixels is None:
         pixels = np.arange(cam.width * cam.height)
-    cx_px = (pixels % cam.width).astype(np.float64)
-    cy_px = (pixels // cam.width).astype(np.float64)
-    xd = (cx_px - cam.K[0, 2]) / cam.K[0, 0]
-    yd = (cy_px - cam.K[1, 2]) / cam.K[1, 1]
-    x, y, (a, b, c, d) = undistort_normalized(xd, yd, cam.dist, jacobian=True)
-    offsets = (np.arange(ss) + 0.5) / ss - 0.5
-    ox, oy = np.meshgrid(offsets, offsets)
-    dxd = ox.reshape(1, -1) / cam.K[0, 0]
-    dyd = oy.reshape(1, -1) / cam.K[1, 1]
-    xs = (x[:, None] + a[:, None] * dxd + b[:, None] * dyd).reshape(-1)
-    ys = (y[:, None] + c[:, None] * dxd + d[:, None] * dyd).reshape(-1)
+    gx, gy, ga, gb, gc, gd = _lens_grid(cam)
+    x, y, a, b, c, d = gx[pixels], gy[pixels], ga[pixels], gb[pixels], gc[pixels], gd[pixels]
+    if ss == 1:
+        xs, ys = x, y
+    else:
+        offsets = (np.arange(ss) + 0.5) / ss - 0.5
+        ox, oy = np.meshgrid(offsets, offsets)
+        dxd = ox.reshape(1, -1) / cam.K[0, 0]
+        dyd = oy.reshape(1, -1) / cam.K[1, 1]
+        xs = (x[:, None] + a[:, None] * dxd + b[:, None] * dyd).reshape(-1)
+        ys = (y[:, None] + c[:, None] * dxd + d[:, None] * dyd).reshape(-1)
     d_cam = np.stack([xs, ys, np.ones_like(xs)], axis=-1)
     d_cam /= np.linalg.norm(d_cam, axis=-1, keepdims=True)
     return np.repeat(pixels, ss * ss), np.broadcast_to(cam.center, d_cam.shape), d_cam @ cam.R
@@ -123,29 +143,27 @@ def project(cam: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_cameras(rng: np.random.Generator, count: int, rings: int, width: int, height: int) -> list[Camera]:
-    """Cameras on rings around the garment, each with its own focal length, centre and distortion."""
+    """Cameras around the garment on `rings` elevation levels, each with its own focal length,
+    principal point and distortion."""
     cams = []
-    elevations = np.linspace(-5.0, 35.0, rings) if rings > 1 else np.array([15.0])
-    per_ring = [count // rings + (1 if r < count % rings else 0) for r in range(rings)]
-    index = 0
-    for ring, n in enumerate(per_ring):
-        offset = ring * 180.0 / max(n, 1)
-        for k in range(n):
-            azimuth = np.radians(offset + 360.0 * k / n + rng.normal(0, 2.0))
-            elevation = np.radians(elevations[ring] + rng.normal(0, 2.0))
-            distance = rng.uniform(2.3, 2.6)
-            eye = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
-                                       np.sin(elevation)])
-            target = rng.normal(0, 0.03, size=3)
-            R, t = look_at(eye, target)
-            f = 1.95 * height * rng.uniform(0.95, 1.05)
-            K = np.array([[f, 0, (width - 1) / 2 + rng.normal(0, width * 0.01)],
-                          [0, f * rng.uniform(0.998, 1.002), (height - 1) / 2 + rng.normal(0, height * 0.01)],
-                          [0, 0, 1.0]])
-            dist = np.array([rng.uniform(-0.15, 0.08), rng.uniform(-0.05, 0.05), rng.normal(0, 5e-4),
-                             rng.normal(0, 5e-4), 0.0])
-            cams.append(Camera(f"cam{index:02d}", width, height, K, dist, R, t))
-            index += 1
+    elevations = np.linspace(0.0, 30.0, rings) if rings > 1 else np.array([15.0])
+    for index in range(count):
+        # A zigzag around the garment: even azimuth steps, elevation cycling through the rings,
+        # so that neighbours overlap (SfM) and the rig still sees from above and below.
+        azimuth = np.radians(360.0 * index / count + rng.normal(0, 2.0))
+        elevation = np.radians(elevations[index % rings] + rng.normal(0, 2.0))
+        distance = rng.uniform(2.3, 2.6)
+        eye = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                   np.sin(elevation)])
+        target = rng.normal(0, 0.03, size=3)
+        R, t = look_at(eye, target)
+        f = 1.95 * height * rng.uniform(0.95, 1.05)
+        K = np.array([[f, 0, (width - 1) / 2 + rng.normal(0, width * 0.01)],
+                      [0, f * rng.uniform(0.998, 1.002), (height - 1) / 2 + rng.normal(0, height * 0.01)],
+                      [0, 0, 1.0]])
+        dist = np.array([rng.uniform(-0.15, 0.08), rng.uniform(-0.05, 0.05), rng.normal(0, 5e-4),
+                         rng.normal(0, 5e-4), 0.0])
+        cams.append(Camera(f"cam{index:02d}", width, height, K, dist, R, t))
     return cams
 
 

@@ -33,7 +33,13 @@ class SensorModel:
         if not noise:
             return np.clip(exposed, 0.0, 1.0)
         electrons = np.clip(exposed, 0.0, 4.0) * self.full_well
-        noisy = rng.poisson(electrons).astype(np.float64) + rng.normal(0.0, self.read_noise, exposed.shape)
+        # Shot and read noise together: their normal limit (variance N + read²) where more than
+        # 50 e- arrive, exact Poisson plus Gaussian read noise where fewer do; pixels that receive
+        # no light at all get read noise only (Poisson(0) is 0).
+        noisy = electrons + np.sqrt(electrons + self.read_noise ** 2) * rng.standard_normal(exposed.shape)
+        low = (electrons > 0) & (electrons < 50.0)
+        if low.any():
+            noisy[low] = rng.poisson(electrons[low]) + rng.normal(0.0, self.read_noise, int(low.sum()))
         return np.clip(noisy / self.full_well, 0.0, 1.0)
 
 

@@ -36,10 +36,13 @@ class SizeSpec:
 
 
 SIZES: dict[str, SizeSpec] = {
-    "tiny": SizeSpec("tiny", cameras=8, camera_rings=2, test_cameras=1, width=320, height=240, lights=8,
-                     colour_patterns=3, test_colour_patterns=1, board_shots=6, dynamic_frames=6,
-                     supersample=2, board_supersample=3, mesh_u=240, mesh_v=100),
-    "small": SizeSpec("small", cameras=16, camera_rings=2, test_cameras=2, width=512, height=384, lights=16,
+    # tiny: 16 cameras 22.5° apart at 480x360 register reliably in SfM, PNG and RAW alike (8
+    # cameras or 320x240 leave most out, 12 cameras fail now and then: too few features); one
+    # sample per pixel, 6 lights and 4 board photos keep it inside the CI render budget.
+    "tiny": SizeSpec("tiny", cameras=16, camera_rings=2, test_cameras=1, width=480, height=360, lights=6,
+                     colour_patterns=3, test_colour_patterns=1, board_shots=4, dynamic_frames=6,
+                     supersample=1, board_supersample=3, mesh_u=240, mesh_v=100),
+    "small": SizeSpec("small", cameras=24, camera_rings=2, test_cameras=2, width=640, height=480, lights=16,
                       colour_patterns=4, test_colour_patterns=2, board_shots=10, dynamic_frames=24,
                       supersample=2, board_supersample=4, mesh_u=400, mesh_v=160),
     "full": SizeSpec("full", cameras=48, camera_rings=3, test_cameras=4, width=1024, height=768, lights=32,

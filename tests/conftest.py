@@ -55,3 +55,20 @@ def manifest() -> dict:
 @pytest.fixture
 def capture_dir(tmp_path: Path) -> Path:
     return write_capture(tmp_path / "capture", base_manifest())
+
+
+@pytest.fixture(scope="session")
+def tiny_capture(tmp_path_factory) -> Path:
+    """One tiny synthetic capture (seed 0, 16-bit linear PNG) shared by read-only tests.
+    Tests must not write into it (run the pipeline with --work elsewhere)."""
+    from sample_data_gen import generate
+
+    return generate(tmp_path_factory.mktemp("gen") / "tiny", size="tiny", seed=0, progress=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_raw_capture(tmp_path_factory) -> Path:
+    """The same capture as `tiny_capture` (seed 0) written as Bayer DNG files."""
+    from sample_data_gen import generate
+
+    return generate(tmp_path_factory.mktemp("gen_raw") / "tiny_raw", size="tiny", seed=0, raw=True, progress=False)

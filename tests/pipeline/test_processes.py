@@ -42,12 +42,16 @@ def process_gone(pid: int, timeout: float = 10.0) -> bool:
     return False
 
 
-def test_a_run_killed_mid_stage_is_completed_by_the_next_run(capture_dir, tmp_path, capsys):
-    flag = tmp_path / "release"
-    proc = start_toy_cli("run", str(capture_dir), "--set", f"mesh.block_until={flag}")
+def start_run_blocked_in_mesh(capture_dir: Path, flag: Path, *args: str) -> tuple[subprocess.Popen, int]:
+    """A run whose mesh stage waits for `flag`; returns it once mesh is running, with mesh's pid."""
+    proc = start_toy_cli("run", str(capture_dir), "--set", f"mesh.block_until={flag}", *args)
     started = Path(str(flag) + ".started")
     wait_for(started)
-    stage_pid = int(started.read_text())
+    return proc, int(started.read_text())
+
+
+def test_a_run_killed_mid_stage_is_completed_by_the_next_run(capture_dir, tmp_path, capsys):
+    proc, stage_pid = start_run_blocked_in_mesh(capture_dir, tmp_path / "release")
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=30)
     assert process_gone(stage_pid), "the stage process outlived its killed parent"
@@ -70,8 +74,7 @@ def test_a_run_killed_mid_stage_is_completed_by_the_next_run(capture_dir, tmp_pa
 
 def test_two_runs_on_one_work_dir(capture_dir, tmp_path, capsys):
     flag = tmp_path / "release"
-    first = start_toy_cli("run", str(capture_dir), "--set", f"mesh.block_until={flag}")
-    wait_for(Path(str(flag) + ".started"))
+    first, _ = start_run_blocked_in_mesh(capture_dir, flag)
 
     # A second run fails at once with a message that says who holds the work dir.
     assert main(["run", str(capture_dir)], registry=toy_registry()) == 2
@@ -94,11 +97,7 @@ def test_two_runs_on_one_work_dir(capture_dir, tmp_path, capsys):
 
 
 def test_ctrl_c_mid_stage_keeps_finished_stages_and_leaves_no_partial_output(capture_dir, tmp_path, capsys):
-    flag = tmp_path / "release"
-    proc = start_toy_cli("run", str(capture_dir), "--set", f"mesh.block_until={flag}")
-    started = Path(str(flag) + ".started")
-    wait_for(started)
-    stage_pid = int(started.read_text())
+    proc, stage_pid = start_run_blocked_in_mesh(capture_dir, tmp_path / "release")
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130

@@ -54,10 +54,10 @@ def _digests(root):
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_same_seed_gives_byte_identical_files_and_raw_matches_png(tiny_capture, tmp_path):
+def test_same_seed_gives_byte_identical_files_and_raw_matches_png(tiny_capture, tiny_raw_capture, tmp_path):
     again = generate(tmp_path / "again", size="tiny", seed=0, progress=False)
     assert _digests(again) == _digests(tiny_capture)
-    raw = generate(tmp_path / "raw", size="tiny", seed=0, raw=True, progress=False)
+    raw = tiny_raw_capture
     shots = json.loads(json.dumps(__import__("yaml").safe_load((raw / "capture.yaml").read_text())["shots"]))
     assert all(s["file"].endswith(".dng") for s in shots)
     for rel in ("images/cam00/all_on", "images/cam03/olat_L02", "calibration/cam01/board_02"):

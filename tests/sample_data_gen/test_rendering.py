@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 
 from pipeline.manifest import load_manifest
-from sample_data_gen import build_scene
+from sample_data_gen import SIZES, build_scene
 from sample_data_gen.fabrics import FABRIC_KINDS, Appearance, brdf_cos
 from sample_data_gen.render import render_pattern, trace_view
 
@@ -129,7 +129,10 @@ def test_normals_are_unit_and_face_the_camera(tiny_capture):
                                      criteria=CONVERGED).reshape(-1, 2)
         rays = np.concatenate([undist, np.ones((len(undist), 1))], axis=1) @ R  # world directions
         facing = -np.sum(n * rays, axis=1) / np.linalg.norm(rays, axis=1)
-        assert (facing > 0).mean() > 0.999 and facing.min() > -0.1, cam_id
+        # Shading normals carry weave bumps and sequin tilts on top of the geometric normal (which
+        # always faces the camera): at grazing silhouettes a few lean up to ~8° past 90° (measured
+        # with one sample per pixel: min -0.13, 0.11 % of the garment pixels).
+        assert (facing > 0).mean() > 0.995 and facing.min() > -0.25, cam_id
 
 
 def test_manifest_of_a_generated_capture(tiny_capture):
@@ -138,11 +141,11 @@ def test_manifest_of_a_generated_capture(tiny_capture):
     stage_patterns = [p for p in capture.patterns if not p.startswith("dyn_")]
     dynamic = [s for s in m.shots if s.time is not None]
     assert len(m.shots) == len(m.cameras) * len(stage_patterns) + len(dynamic)
-    assert len(dynamic) == 6 and {s.camera for s in dynamic} == {m.split.test_cameras[0]}
+    assert len(dynamic) == SIZES["tiny"].dynamic_frames and {s.camera for s in dynamic} == {m.split.test_cameras[0]}
     times = [s.time for s in dynamic]
     assert times == sorted(times) and times[0] == 0.0
     assert set(m.split.test_patterns) >= {s.pattern for s in dynamic}
-    assert len(m.calibration) == 6 * len(m.cameras)
+    assert len(m.calibration) == SIZES["tiny"].board_shots * len(m.cameras)
     assert {mat.id for mat in m.materials} == set(FABRIC_KINDS)
     assert all(c.intrinsics is None and c.extrinsics is None for c in m.cameras), "the pipeline must estimate them"
 

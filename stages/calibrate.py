@@ -1,0 +1,717 @@
+"""calibrate: camera intrinsics and lens distortion from ChArUco board photos (OpenCV contrib).
+
+Per camera, or per shared-lens group (`intrinsics_group`: the group's board photos are pooled into
+one `cv2.calibrateCamera`, one K and distortion, each photo its own board pose):
+
+1. decode each board photo to linear light (`stages.imaging`), detect the ChArUco board on an
+   8-bit rendering of its luminance (`CharucoDetector.detectBoard`, corners next to a single
+   marker included so that partial boards count), then refine every corner on the *linear*
+   luminance, lightly blurred, with a window that stays inside the white margin around the
+   markers and inside the image, and keep only corners that look like an X-junction (two
+   bright and two dark sectors, point-symmetric: not a shadow or occluder edge). Measured on
+   the synthetic captures: corner error 0.10 px (detector) → 0.027 px;
+2. reject photos with too few corners, corners (nearly) on a line, or a board nearly edge-on;
+3. calibrate, then repeatedly: reject photos whose fitted pose is edge-on or behind the camera,
+   the worst photo whose median corner error is far above its camera's typical one, or else
+   the worst corner of each photo far off the fit; refit after each step;
+4. refuse (StageInputError naming the cameras and the fix) when too few photos remain or the
+   result is not trustworthy: non-finite values, RMS above `max_rms_px`, photos that all face
+   the camera (focal length undetermined), a focal length OpenCV reports as uncertain, a
+   principal point outside the image, a radial distortion that folds inside the image.
+
+Cameras whose intrinsics the manifest gives are passed through ("source": "manifest"); the
+stage is skipped when every camera has them. Pixel convention: OpenCV (centre of the top-left
+pixel at (0, 0)); distortion: OpenCV order k1 k2 p1 p2 k3, always written with 5 coefficients
+(zeros where the model fixes them).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from pipeline.config import option
+from pipeline.errors import StageInputError
+from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+from stages.imaging import ImageDecodeError, decode_image, luminance, to_display_u8
+
+GT_CAMERAS = "cameras.json"
+ASYMMETRY = 0.2
+"""Largest mean difference between opposite points on the ring around a corner, as a fraction of
+the ring's contrast, for it to count as a chessboard X-junction."""
+DISTORTION_FLAGS = {
+    "k1k2": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2p1p2": cv2.CALIB_FIX_K3,
+    "k1k2p1p2k3": 0,
+}
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """Settings of the calibrate stage."""
+
+    distortion_model: Literal["k1k2", "k1k2p1p2", "k1k2p1p2k3"] = option("k1k2p1p2")
+    """Lens distortion coefficients to fit (the others are held at 0): radial k1 k2, tangential p1 p2,
+    radial k3. Measured on the small synthetic capture (worst of 24 cameras): without p1 p2 the
+    principal point absorbs the tangential part (4.1 px off instead of 0.44 px); k3 over-fits the
+    frame corners (lens error 0.67 px instead of 0.55 px)."""
+    min_corners: Annotated[int, Field(ge=4)] = option(8)
+    """A board photo with fewer detected ChArUco corners than this is rejected."""
+    min_views: Annotated[int, Field(ge=2)] = option(3)
+    """Fewest usable board photos per camera (per group for shared intrinsics) to calibrate it."""
+    outlier_factor: Annotated[float, Field(gt=1.0)] = option(3.0)
+    """After a fit, a photo whose median corner error exceeds this many times the typical (median)
+    one of its camera's photos (and `outlier_min_px`) is rejected, and the camera refitted."""
+    outlier_min_px: Annotated[float, Field(ge=0.0)] = option(0.5)
+    """A photo is never rejected as an outlier for a median corner error below this (pixels)."""
+    corner_outlier_factor: Annotated[float, Field(gt=1.0)] = option(6.0)
+    """A single corner whose reprojection error exceeds this many times the median of all corners
+    (and `corner_outlier_min_px`) is dropped from its photo (glare, an occluding edge), and the
+    camera refitted. For Gaussian corner noise, 6x the median is 7 sigma: no good corner goes."""
+    corner_outlier_min_px: Annotated[float, Field(ge=0.0)] = option(0.1)
+    """A corner is never dropped for a reprojection error below this (pixels)."""
+    max_tilt_deg: Annotated[float, Field(gt=0.0, lt=90.0)] = option(80.0)
+    """Board photos seen more edge-on than this (angle between the board normal and the line of
+    sight) are rejected: their corners are foreshortened into near-lines."""
+    min_tilt_deg: Annotated[float, Field(ge=0.0, lt=90.0)] = option(10.0)
+    """At least two usable photos must show the board tilted this much (fitted pose): photos that
+    all face the camera leave the focal length undetermined (a far board and a long lens look alike)."""
+    max_rms_px: Annotated[float, Field(gt=0.0)] = option(2.0)
+    """Refuse a calibration whose final reprojection RMS is above this (pixels)."""
+    max_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.02)
+    """Refuse a calibration whose focal length the photos leave uncertain by more than this
+    fraction (OpenCV's standard deviation estimate; few corners in few photos do this)."""
+    refine_corners: bool = option(True)
+    """Refine the detector's corners on the linear luminance (cv2.cornerSubPix); off keeps the
+    detector's own refinement on the 8-bit image (measured: reprojection RMS 3x, focal error 2x
+    worse on the synthetic captures)."""
+    refine_blur_px: Annotated[float, Field(ge=0.0, le=5.0)] = option(1.0)
+    """Gaussian sigma (pixels) applied before corner refinement; it removes cornerSubPix's bias on
+    sharp, pixel-aliased edges (measured: corner RMS 0.056 → 0.037 px on clean renders)."""
+    refine_window_frac: Annotated[float, Field(gt=0.0, le=1.0)] = option(0.5)
+    """Half-width of each corner's refinement window as a fraction of its distance to the nearest
+    marker corner, so that the window sees the chessboard corner and not the marker."""
+    adjacent_markers: Annotated[int, Field(ge=1, le=2)] = option(1)
+    """Markers next to a ChArUco corner that must be detected for the corner to count (OpenCV
+    minMarkers). 1 keeps the corners at the edge of a partly visible board."""
+    try_refine_markers: bool = option(True)
+    """Look again for markers the first pass missed, where the board layout predicts them."""
+
+
+@dataclass
+class View:
+    """One board photo: its detection and, once calibrated, its fit."""
+
+    index: int
+    file: str
+    camera: str
+    markers: int = 0
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    image_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    object_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    reason: str | None = None
+    """Why the photo is not used (None: used)."""
+    corners_dropped: int = 0
+    """Corners removed as outliers after a fit."""
+    rms_px: float | None = None
+    tilt_deg: float | None = None
+    rvec: np.ndarray | None = None
+    tvec: np.ndarray | None = None
+
+
+class Calibrate(Stage):
+    name = "calibrate"
+    version = "1"
+    upstream = ()
+    config_class = CalibrateConfig
+
+    def skip_reason(self, capture, config):
+        if all(c.intrinsics is not None for c in capture.manifest.cameras):
+            return "intrinsics are given in the manifest for every camera"
+        return None
+
+    def inputs(self, capture, config):
+        m = capture.manifest
+        files = [c.file for c in m.calibration]
+        gt = _ground_truth_file(capture)
+        if gt is not None:
+            files.append(gt)
+        part = {
+            "board": m.board.model_dump(mode="json") if m.board else None,
+            "calibration": [c.model_dump(mode="json") for c in m.calibration],
+            "cameras": [{"id": c.id, "width": c.width, "height": c.height, "intrinsics_group": c.intrinsics_group,
+                         "intrinsics": c.intrinsics.model_dump(mode="json") if c.intrinsics else None}
+                        for c in m.cameras],
+            "ground_truth": m.ground_truth,
+        }
+        return StageInputs(files=tuple(files), manifest=part)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg: CalibrateConfig = ctx.config
+        capture = ctx.capture
+        m = capture.manifest
+        # Parallel over photos with Python threads (OpenCV and the PNG decoder release the GIL).
+        # Stages run in spawned processes (pipeline.executor), where cv2.setNumThreads is safe;
+        # detection is parallelised over photos with Python threads instead.
+        threads = max(1, ctx.threads)
+
+        todo = [c for c in m.cameras if c.intrinsics is None]
+        shots_of = {c.id: [] for c in m.cameras}
+        for i, shot in enumerate(m.calibration):
+            shots_of[shot.camera].append(i)
+        missing = [c.id for c in todo if not shots_of[c.id]]
+        if missing:
+            raise StageInputError(
+                f"capture.yaml: {_cams(missing)} {'has' if len(missing) == 1 else 'have'} no intrinsics and no board "
+                f"photos in 'calibration'; add ChArUco board photos of {'it' if len(missing) == 1 else 'them'} "
+                "or give cameras[].intrinsics")
+        if m.board is None:  # the manifest loader already requires a board with calibration shots
+            raise StageInputError("capture.yaml: board: no ChArUco board is described; add the board spec")
+
+        # Groups: cameras sharing a lens are calibrated together; the others alone.
+        groups: dict[str, list[str]] = {}
+        for cam in todo:
+            groups.setdefault(cam.intrinsics_group or f"\0{cam.id}", []).append(cam.id)
+
+        # 1. Detection.
+        board = make_board(m.board)
+        shot_indices = [i for cam in todo for i in shots_of[cam.id]]
+        views = self._detect_all(ctx, board, shot_indices, threads)
+
+        hint = spec_hint(list(views.values()))
+
+        # 2.-4. Calibration per group.
+        cameras_out: dict[str, dict] = {}
+        failures: list[tuple[list[str], str]] = []
+        for key, cam_ids in ctx.progress(list(groups.items()), total=len(groups), desc="calibrating"):
+            group_views = [views[i] for cid in cam_ids for i in shots_of[cid]]
+            size = (capture.cameras[cam_ids[0]].width, capture.cameras[cam_ids[0]].height)
+            try:
+                result = calibrate_group(group_views, board, size, cfg, say=ctx.say, hint=hint)
+            except GroupRefused as exc:
+                failures.append((cam_ids, str(exc)))
+                continue
+            group_name = None if key.startswith("\0") else key
+            for cid in cam_ids:
+                cameras_out[cid] = _camera_entry(cid, group_name, size, result, [v for v in group_views
+                                                                                 if v.camera == cid])
+            ctx.say(f"{_cams(cam_ids)}: RMS {result['rms_px']:.3f} px from {len(result['used'])} board photos, "
+                    f"fx {result['K'][0, 0]:.2f} fy {result['K'][1, 1]:.2f} cx {result['K'][0, 2]:.2f} "
+                    f"cy {result['K'][1, 2]:.2f}")
+        if failures:
+            (first_ids, first), rest = failures[0], failures[1:]
+            same = [ids for ids, why in rest if why == first]
+            other = [(ids, why) for ids, why in rest if why != first]
+            ids = first_ids + [c for group in same for c in group]
+            text = f"cannot calibrate {_cams(ids)}: {first}"
+            if other:  # one line: the other problems by camera, their reasons in the log above
+                text += f" (also {', '.join(c for group, _ in other for c in group)}: " + "; ".join(
+                    f"{_cams(group)}: {why.split(';')[0]}" for group, why in other[:3]) + \
+                    ("; ..." if len(other) > 3 else "") + ")"
+            raise StageInputError(text)
+
+        for cam in m.cameras:
+            if cam.intrinsics is not None:
+                cameras_out[cam.id] = _manifest_entry(cam)
+        cameras_out = {c.id: cameras_out[c.id] for c in m.cameras}
+
+        metrics = self._metrics(ctx, cameras_out)
+        (ctx.out_dir / "intrinsics.json").write_text(json.dumps({"cameras": cameras_out}, indent=2, allow_nan=False))
+        detections = {"board": m.board.model_dump(mode="json"),
+                      "shots": [_view_json(views[i]) for i in shot_indices]}
+        (ctx.out_dir / "detections.json").write_text(json.dumps(detections, allow_nan=False))
+        return StageResult(artifacts={"intrinsics": "intrinsics.json", "detections": "detections.json"},
+                           metrics=metrics)
+
+    # -----------------------------------------------------------------------------------------
+
+    def _detect_all(self, ctx: StageContext, board, indices: list[int], threads: int) -> dict[int, View]:
+        cfg: CalibrateConfig = ctx.config
+        m = ctx.capture.manifest
+        local = threading.local()
+
+        def work(i: int) -> View:
+            if not hasattr(local, "detector"):
+                local.detector = make_detector(board, cfg)
+            shot = m.calibration[i]
+            cam = ctx.capture.cameras[shot.camera]
+            try:
+                rgb = decode_image(ctx.input_path(shot.file), shot.encoding)
+            except ImageDecodeError as exc:
+                raise StageInputError(f"{shot.file}: cannot decode the board photo ({exc}); replace the file or "
+                                      f"remove calibration[{i}] from capture.yaml") from None
+            h, w = rgb.shape[:2]
+            if (w, h) != (cam.width, cam.height):
+                raise StageInputError(f"{shot.file}: the board photo is {w}x{h} but camera {cam.id} is "
+                                      f"{cam.width}x{cam.height} (cameras[].width/height); fix the camera size "
+                                      "or the photo")
+            view = View(index=i, file=shot.file, camera=shot.camera)
+            detect_view(view, luminance(rgb), board, local.detector, cfg)
+            return view
+
+        views: dict[int, View] = {}
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for view in ctx.progress(pool.map(work, indices), total=len(indices), desc="detecting"):
+                views[view.index] = view
+        for i in indices:
+            if views[i].reason:
+                ctx.say(f"rejected {views[i].file}: {views[i].reason}")
+        return views
+
+    def _metrics(self, ctx: StageContext, cameras: dict[str, dict]) -> dict[str, Any]:
+        calibrated = {cid: c for cid, c in cameras.items() if c["source"] == "calibrated"}
+        metrics: dict[str, Any] = {
+            "calibrate.cameras": len(calibrated),
+            "calibrate.reproj_rms_px": max((c["rms_px"] for c in calibrated.values()), default=None),
+            "calibrate.views_used": sum(len(c["views_used"]) for c in calibrated.values()),
+            "calibrate.views_rejected": sum(len(c["views_rejected"]) for c in calibrated.values()),
+        }
+        gt_rel = _ground_truth_file(ctx.capture)
+        if gt_rel is None:
+            return metrics
+        try:
+            gt = json.loads(ctx.input_path(gt_rel).read_text())
+        except (OSError, ValueError) as exc:
+            raise StageInputError(f"{gt_rel}: cannot read the ground-truth cameras ({exc}); fix or remove it") from None
+        focal, centre, dist = [], [], []
+        for cid, c in calibrated.items():
+            g = gt.get(cid) if isinstance(gt, dict) else None
+            if not isinstance(g, dict) or not all(k in g for k in ("fx", "fy", "cx", "cy")):
+                continue
+            errors = ground_truth_errors(c, g)
+            c["ground_truth_errors"] = errors
+            focal.append(errors["focal_rel_err"])
+            centre.append(errors["principal_point_err_px"])
+            if errors["distortion_err_px"] is not None:
+                dist.append(errors["distortion_err_px"])
+        if focal:
+            metrics["calibrate.focal_rel_err"] = max(focal)
+            metrics["calibrate.principal_point_err_px"] = max(centre)
+            metrics["calibrate.distortion_err_px"] = max(dist) if dist else None
+        return metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# Detection
+
+
+def make_board(spec) -> "cv2.aruco.CharucoBoard":
+    """The OpenCV board of a manifest `Board` (board frame: x right, y down, z into the board)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec.dictionary))
+    board = cv2.aruco.CharucoBoard((spec.squares_x, spec.squares_y), spec.square_size, spec.marker_size, dictionary)
+    if spec.legacy_pattern:
+        board.setLegacyPattern(True)
+    return board
+
+
+def make_detector(board, cfg: CalibrateConfig) -> "cv2.aruco.CharucoDetector":
+    charuco = cv2.aruco.CharucoParameters()
+    charuco.minMarkers = cfg.adjacent_markers
+    charuco.tryRefineMarkers = cfg.try_refine_markers
+    params = cv2.aruco.DetectorParameters()
+    # Sub-pixel marker corners seed the corner interpolation (no measurable change in the result
+    # after refine_corners on the synthetic captures).
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.CharucoDetector(board, charuco, params, cv2.aruco.RefineParameters())
+
+
+def detect_view(view: View, lum: np.ndarray, board, detector, cfg: CalibrateConfig) -> None:
+    """Fill `view` with the board's corners in `lum` (linear luminance), or the reason it has none."""
+    lum = np.nan_to_num(lum.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    gray = to_display_u8(lum)
+    corners, ids, marker_corners, marker_ids = detector.detectBoard(gray)
+    view.markers = 0 if marker_ids is None else len(marker_ids)
+    if view.markers == 0:
+        view.reason = "no board found (no ArUco marker of the board's dictionary detected)"
+        return
+    if ids is None or len(ids) == 0:
+        view.reason = (f"{view.markers} markers but no ChArUco corner: the markers do not fit the board "
+                       "spec (board.squares_x/squares_y/legacy_pattern) or too few are visible")
+        return
+    points = corners.reshape(-1, 2).astype(np.float64)
+    ids = ids.reshape(-1).astype(np.int32)
+    if cfg.refine_corners:
+        mk = np.concatenate([np.asarray(c).reshape(-1, 2) for c in marker_corners]).astype(np.float64)
+        points, keep = refine_corners(lum, points, mk, cfg.refine_blur_px, cfg.refine_window_frac)
+        ids = ids[keep]
+    finite = np.isfinite(points).all(axis=1)
+    points, ids = points[finite], ids[finite]
+    view.ids = ids
+    view.image_points = points
+    if len(ids):
+        obj, img = board.matchImagePoints(points.reshape(-1, 1, 2).astype(np.float32), ids.reshape(-1, 1))
+        view.object_points = np.asarray(obj, np.float64).reshape(-1, 3)
+        view.image_points = np.asarray(img, np.float64).reshape(-1, 2)
+    view.reason = check_geometry(view, board, cfg)
+
+
+def refine_corners(lum: np.ndarray, points: np.ndarray, marker_corners: np.ndarray, blur: float,
+                   window_frac: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel corners on the linear luminance; returns (points, kept mask).
+
+    Each corner's window (half-size `window_frac` × its distance to the nearest marker corner) sees
+    only the chessboard X-junction. Corners whose window would cross the image border are
+    dropped: the border padding biases them by tenths of a pixel. Corners too close to a marker
+    for a 2-pixel window keep the detector's position."""
+    h, w = lum.shape
+    image = cv2.GaussianBlur(lum, (0, 0), blur) if blur > 0 else lum
+    image = np.ascontiguousarray(image, dtype=np.float32)
+    d_marker = np.linalg.norm(points[:, None, :] - marker_corners[None], axis=2).min(axis=1)
+    d_border = np.minimum.reduce([points[:, 0], points[:, 1], w - 1 - points[:, 0], h - 1 - points[:, 1]])
+    half_marker = np.floor(d_marker * window_frac)
+    half_border = np.floor(d_border - 1 - 2 * blur)
+    keep = half_border >= 2
+    half = np.minimum(np.minimum(half_marker, half_border), 30).astype(int)
+    out = points.copy()
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
+    for size in np.unique(half[keep & (half >= 2)]):
+        sel = keep & (half == size)
+        start = points[sel].astype(np.float32).reshape(-1, 1, 2)
+        refined = cv2.cornerSubPix(image, start, (int(size), int(size)), (-1, -1), criteria).reshape(-1, 2)
+        moved = np.linalg.norm(refined - points[sel], axis=1)
+        # A corner that wanders further than its window found something else: keep the detector's.
+        out[sel] = np.where((moved <= size)[:, None], refined, points[sel])
+    # Only real X-junctions count: a corner interpolated into a shadow, behind a hand or off the
+    # paper has no two bright and two dark sectors around it.
+    keep &= is_x_junction(image, out, np.maximum(half, 2) * 0.8)
+    return out[keep], keep
+
+
+def is_x_junction(image: np.ndarray, points: np.ndarray, radius: np.ndarray, samples: int = 32,
+                  min_contrast: float = 0.15, max_asymmetry: float = ASYMMETRY) -> np.ndarray:
+    """Whether the image around each point reads bright-dark-bright-dark on a circle of `radius`
+    (a chessboard corner) with a Michelson contrast of at least `min_contrast`."""
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    angles = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
+    xs = (points[:, 0:1] + radius[:, None] * np.cos(angles)[None]).astype(np.float32)
+    ys = (points[:, 1:2] + radius[:, None] * np.sin(angles)[None]).astype(np.float32)
+    ring = cv2.remap(image, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    lo, hi = ring.min(axis=1, keepdims=True), ring.max(axis=1, keepdims=True)
+    contrast = ((hi - lo) / np.maximum(hi + lo, 1e-12)).reshape(-1)
+    bright = ring > (hi + lo) / 2
+    changes = np.count_nonzero(bright != np.roll(bright, 1, axis=1), axis=1)
+    # Two straight edges crossing: opposite sectors have one colour. An occluding edge, a shadow
+    # border or the paper's edge next to the corner breaks that symmetry.
+    asymmetry = (np.abs(ring - np.roll(ring, samples // 2, axis=1)).mean(axis=1)
+                 / np.maximum((hi - lo).reshape(-1), 1e-12))
+    return (changes == 4) & (contrast >= min_contrast) & (asymmetry <= max_asymmetry) & np.isfinite(contrast)
+
+
+def check_geometry(view: View, board, cfg: CalibrateConfig) -> str | None:
+    """Why a view's corners cannot constrain a calibration (None when they can)."""
+    n = len(view.ids)
+    if n < cfg.min_corners:
+        return f"only {n} ChArUco corners (min_corners = {cfg.min_corners})"
+    if board.checkCharucoCornersCollinear(view.ids.reshape(-1, 1)):
+        return "the corners lie on one line of the board (degenerate)"
+    obj = view.object_points[:, :2] - view.object_points[:, :2].mean(axis=0)
+    img = view.image_points - view.image_points.mean(axis=0)
+    s_obj = np.linalg.svd(obj, compute_uv=False) / math.sqrt(n)
+    square = board.getSquareLength()
+    if not np.isfinite(s_obj).all() or s_obj[1] < 0.25 * square:
+        return "the corners are nearly on one line of the board (degenerate)"
+    # Foreshortening from the best affine map board → image: its singular-value ratio is the cosine
+    # of the board's tilt (weak perspective). An edge-on board squeezes the corners into a line.
+    A, *_ = np.linalg.lstsq(np.c_[obj, np.ones(n)], img, rcond=None)
+    s = np.linalg.svd(A[:2], compute_uv=False)
+    if not np.isfinite(s).all() or s[0] <= 0:
+        return "the corners are degenerate in the image"
+    s_img = np.linalg.svd(img, compute_uv=False) / math.sqrt(n)
+    if s_img[1] < 1.0:
+        return f"the corners are nearly on one line in the image (spread {s_img[1]:.2f} px across)"
+    ratio = s[1] / s[0]
+    if ratio < math.cos(math.radians(cfg.max_tilt_deg)):
+        tilt = math.degrees(math.acos(min(1.0, ratio)))
+        return (f"the board is nearly edge-on (about {tilt:.0f} deg from facing the camera; "
+                f"max_tilt_deg = {cfg.max_tilt_deg:g})")
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Calibration
+
+
+class GroupRefused(Exception):
+    """A camera (group) cannot be calibrated; the message says why and how to fix it."""
+
+
+def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: CalibrateConfig, say=print,
+                    hint: str = "") -> dict:
+    """Calibrate one camera or shared-lens group from its views (rejecting outliers on the way).
+
+    Marks rejected views' `reason`; returns {K, D, rms_px, used, sd}. Raises GroupRefused."""
+    total = len(views)
+    usable = [v for v in views if v.reason is None]
+    fix = ("add board photos that show at least {mc} ChArUco corners at varied tilts (or give the intrinsics in "
+           "capture.yaml)").format(mc=cfg.min_corners)
+    if len(usable) < cfg.min_views:
+        raise GroupRefused(f"only {_photos(len(usable))} of {total} (min_views = {cfg.min_views}; "
+                           f"{_reject_summary(views)}); {fix}{hint}")
+    flags = DISTORTION_FLAGS[cfg.distortion_model]
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    guess = None
+    while True:
+        fit = _fit(usable, size, flags, criteria, guess)
+        if fit is None:
+            raise GroupRefused(f"OpenCV could not fit the {len(usable)} usable board photos (degenerate "
+                               f"geometry); {fix}")
+        K, D, rvecs, tvecs, sd = fit
+        guess = (K, D)
+        residuals = []
+        for v, rv, tv in zip(usable, rvecs, tvecs):
+            v.rvec, v.tvec = np.asarray(rv, np.float64).reshape(3), np.asarray(tv, np.float64).reshape(3)
+            proj, _ = cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)
+            err = np.linalg.norm(proj.reshape(-1, 2) - v.image_points, axis=1)
+            err = np.where(np.isfinite(err), err, np.inf)
+            residuals.append(err)
+            v.rms_px = float(np.sqrt(np.mean(err ** 2)))
+            v.tilt_deg = _tilt_deg(v)
+        bad: list[tuple[View, str]] = []
+        # (a) poses that make no sense: behind the camera or edge-on.
+        for v in usable:
+            if not np.isfinite(v.tvec).all() or v.tvec[2] <= 0:
+                bad.append((v, "the fitted board pose is behind the camera"))
+            elif v.tilt_deg is not None and v.tilt_deg > cfg.max_tilt_deg:
+                bad.append((v, f"the board is nearly edge-on ({v.tilt_deg:.0f} deg in the fitted pose; "
+                               f"max_tilt_deg = {cfg.max_tilt_deg:g})"))
+        # (b) whole photos far off the fit (a wrong detection, a moving board), judged by their
+        # median corner error so that one bad corner does not condemn its photo; worst first,
+        # as a bad photo inflates every other's error.
+        if not bad:
+            medians = np.array([float(np.median(err)) for err in residuals])
+            typical = float(np.median(medians))
+            threshold = max(cfg.outlier_factor * typical, cfg.outlier_min_px)
+            # Large pooled groups drop every outlier at once: each refit costs O(photos^3).
+            order = np.argsort(-medians)[:1 if len(usable) <= 30 else len(usable)]
+            for k in order:
+                if medians[k] > threshold:
+                    bad.append((usable[k], f"outlier: median corner error {medians[k]:.3f} px, typical "
+                                           f"{typical:.3f} px (threshold {threshold:.3f} px)"))
+        # (c) single corners far off the fit (glare, an occluder's edge): the worst of each photo
+        # is dropped, and the camera refitted, until none is left.
+        if not bad:
+            limit = max(cfg.corner_outlier_factor * float(np.median(np.concatenate(residuals))),
+                        cfg.corner_outlier_min_px)
+            dropped = False
+            for v, err in zip(usable, residuals):
+                j = int(np.argmax(err))
+                if err[j] > limit:
+                    dropped = True
+                    v.corners_dropped += 1
+                    keep = np.arange(len(err)) != j
+                    v.ids, v.image_points, v.object_points = v.ids[keep], v.image_points[keep], v.object_points[keep]
+                    reason = check_geometry(v, board, cfg)
+                    if reason:
+                        bad.append((v, f"{reason} after dropping {v.corners_dropped} corners off the fit by more "
+                                       f"than {limit:.2f} px"))
+            if dropped and not bad:
+                continue
+        if not bad:
+            break
+        for v, reason in bad:
+            v.reason = reason
+            v.rms_px = v.rms_px if v.rms_px is not None and math.isfinite(v.rms_px) else None
+            say(f"rejected {v.file}: {reason}")
+        usable = [v for v in usable if v.reason is None]
+        if len(usable) < cfg.min_views:
+            raise GroupRefused(f"only {_photos(len(usable))} of {total} after rejecting outliers "
+                               f"(min_views = {cfg.min_views}; {_reject_summary(views)}); {fix}")
+    points = np.concatenate([(cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)[0].reshape(-1, 2)
+                              - v.image_points) for v in usable])
+    rms = float(np.sqrt(np.mean(np.sum(points ** 2, axis=1))))
+    tilted = sum(1 for v in usable if v.tilt_deg is not None and v.tilt_deg >= cfg.min_tilt_deg)
+    if tilted < 2:
+        most = max((v.tilt_deg or 0.0 for v in usable), default=0.0)
+        raise GroupRefused(f"the board faces the camera in nearly every photo ({tilted} of {len(usable)} tilted by "
+                           f"min_tilt_deg = {cfg.min_tilt_deg:g} deg or more, the most {most:.0f} deg), so the "
+                           "focal length is not determined; add board photos tilted 20-45 deg in different directions")
+    _check_result(K, D, rms, sd, size, cfg, fix)
+    return {"K": K, "D": D, "rms_px": rms, "used": usable, "sd": sd}
+
+
+def _fit(views: list[View], size, flags, criteria, guess=None):
+    """calibrateCameraExtended on the views; `guess` (K, D) of a previous fit starts a refit."""
+    obj = [v.object_points.astype(np.float32).reshape(-1, 1, 3) for v in views]
+    img = [v.image_points.astype(np.float32).reshape(-1, 1, 2) for v in views]
+    K0, D0 = (guess[0].copy(), guess[1].copy()) if guess is not None else (None, None)
+    if guess is not None:
+        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+    try:
+        _, K, D, rvecs, tvecs, sd_int, _, _ = cv2.calibrateCameraExtended(obj, img, size, K0, D0, flags=flags,
+                                                                           criteria=criteria)
+    except cv2.error:
+        return None
+    D = np.asarray(D, np.float64).reshape(-1)
+    D5 = np.zeros(5)
+    D5[:min(5, len(D))] = D[:5]
+    if not (np.isfinite(K).all() and np.isfinite(D5).all()):
+        return None
+    return np.asarray(K, np.float64), D5, rvecs, tvecs, np.asarray(sd_int, np.float64).reshape(-1)
+
+
+def _tilt_deg(v: View) -> float | None:
+    if v.rvec is None or not np.isfinite(v.rvec).all():
+        return None
+    R, _ = cv2.Rodrigues(v.rvec)
+    centre = R @ v.object_points.mean(axis=0) + v.tvec
+    norm = np.linalg.norm(centre)
+    if not math.isfinite(norm) or norm <= 0:
+        return None
+    cos = abs(float(R[:, 2] @ centre)) / norm
+    return math.degrees(math.acos(min(1.0, cos)))
+
+
+def _check_result(K, D, rms, sd, size, cfg: CalibrateConfig, fix: str) -> None:
+    w, h = size
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (np.isfinite(K).all() and np.isfinite(D).all() and math.isfinite(rms)):
+        raise GroupRefused(f"the fit is not finite; {fix}")
+    if not (fx > 0 and fy > 0 and 0.5 < fx / fy < 2.0):
+        raise GroupRefused(f"the fit is implausible (fx {fx:.4g}, fy {fy:.4g}); {fix}")
+    if not (0 <= cx <= w - 1 and 0 <= cy <= h - 1):
+        raise GroupRefused(f"the fitted principal point ({cx:.1f}, {cy:.1f}) lies outside the {w}x{h} image; {fix}")
+    if rms > cfg.max_rms_px:
+        raise GroupRefused(f"reprojection RMS {rms:.2f} px exceeds max_rms_px = {cfg.max_rms_px:g} (wrong board "
+                           f"spec, a moving board or rolling shutter?); check board in capture.yaml or {fix}")
+    sd_f = max(sd[0] / fx, sd[1] / fy) if len(sd) >= 2 else math.inf
+    if not math.isfinite(sd_f) or sd_f > cfg.max_focal_sd_rel:
+        raise GroupRefused(f"the board photos do not pin down the focal length (±{100 * sd_f:.1f} %, "
+                           f"max_focal_sd_rel = {cfg.max_focal_sd_rel:g}); {fix}")
+    folds = _distortion_folds(K, D, size)
+    if folds:
+        raise GroupRefused(f"the fitted distortion folds back inside the image ({folds}); {fix}")
+
+
+def _distortion_folds(K, D, size) -> str:
+    """Where the radial distortion stops being monotonic before reaching the image corners ('' if never)."""
+    w, h = size
+    k1, k2, k3 = D[0], D[1], D[4]
+    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], np.float64)
+    rd_max = float(np.max(np.hypot((corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1])))
+    r = np.linspace(0.0, 3.0 * rd_max + 1e-9, 3000)
+    rd = r * (1 + k1 * r ** 2 + k2 * r ** 4 + k3 * r ** 6)
+    reach = np.nonzero(rd >= rd_max)[0]
+    if len(reach) == 0:
+        return f"the image corners at radius {rd_max:.2f} are never reached"
+    slope = np.diff(rd[:reach[0] + 1])
+    if np.any(slope <= 0):
+        return f"at normalised radius {r[int(np.argmax(slope <= 0))]:.2f}, image corners at {rd_max:.2f}"
+    return ""
+
+
+# ---------------------------------------------------------------------------------------------
+# Output
+
+
+def _camera_entry(cid: str, group: str | None, size, result: dict, views: list[View]) -> dict:
+    K, D = result["K"], result["D"]
+    used = [v for v in views if v.reason is None]
+    res = [cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)[0].reshape(-1, 2) - v.image_points for v in used]
+    rms = float(np.sqrt(np.mean(np.sum(np.concatenate(res) ** 2, axis=1)))) if res else None
+    sd = result["sd"]
+    return {
+        "source": "calibrated", "group": group, "width": int(size[0]), "height": int(size[1]),
+        "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+        "distortion": [float(x) for x in D[:5]],
+        "rms_px": _finite(rms),
+        "group_rms_px": _finite(result["rms_px"]) if group is not None else None,
+        "std_dev": {"fx": _finite(sd[0]), "fy": _finite(sd[1]), "cx": _finite(sd[2]), "cy": _finite(sd[3])},
+        "views_used": [v.file for v in used],
+        "views_rejected": [{"file": v.file, "reason": v.reason} for v in views if v.reason is not None],
+    }
+
+
+def _manifest_entry(cam) -> dict:
+    intr = cam.intrinsics
+    dist = list(intr.distortion) + [0.0] * max(0, 5 - len(intr.distortion))
+    return {"source": "manifest", "group": cam.intrinsics_group, "width": cam.width, "height": cam.height,
+            "fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "distortion": [float(x) for x in dist],
+            "rms_px": None, "views_used": [], "views_rejected": []}
+
+
+def _view_json(v: View) -> dict:
+    out = {"file": v.file, "camera": v.camera, "markers": v.markers, "corners": int(len(v.ids)),
+           "corners_dropped": v.corners_dropped,
+           "used": v.reason is None, "reason": v.reason, "rms_px": _finite(v.rms_px),
+           "tilt_deg": _finite(v.tilt_deg), "ids": [int(i) for i in v.ids],
+           "image_points": [[round(float(x), 4), round(float(y), 4)] for x, y in v.image_points]}
+    if v.reason is None and v.rvec is not None:
+        R, _ = cv2.Rodrigues(v.rvec)
+        out["board_to_camera"] = {"R": R.tolist(), "t": v.tvec.tolist()}
+    return out
+
+
+def ground_truth_errors(cam: dict, gt: dict) -> dict:
+    """Errors of a calibrated camera against ground truth: focal (relative), principal point and the
+    lens model (largest displacement difference over the image, pixels)."""
+    focal = max(abs(cam["fx"] - gt["fx"]) / gt["fx"], abs(cam["fy"] - gt["fy"]) / gt["fy"])
+    centre = math.hypot(cam["cx"] - gt["cx"], cam["cy"] - gt["cy"])
+    dist_err = None
+    gd = list(gt.get("distortion") or [])
+    if len(gd) in (0, 4, 5, 8):
+        w, h = cam["width"], cam["height"]
+        xs, ys = np.meshgrid(np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13))
+        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
+        K_gt = np.array([[gt["fx"], 0, gt["cx"]], [0, gt["fy"], gt["cy"]], [0, 0, 1]], np.float64)
+        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
+        rays = cv2.undistortPoints(pixels.reshape(-1, 1, 2), K_gt, np.array(gd, np.float64) if gd else None,
+                                   criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12))
+        rays = np.c_[rays.reshape(-1, 2), np.ones(len(pixels))]
+        proj, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.array(cam["distortion"], np.float64))
+        dist_err = _finite(float(np.max(np.linalg.norm(proj.reshape(-1, 2) - pixels, axis=1))))
+    return {"focal_rel_err": _finite(focal), "principal_point_err_px": _finite(centre), "distortion_err_px": dist_err}
+
+
+def _ground_truth_file(capture) -> str | None:
+    gt = capture.manifest.ground_truth
+    if not gt:
+        return None
+    rel = f"{gt.rstrip('/')}/{GT_CAMERAS}"
+    return rel if capture.path(rel).is_file() else None
+
+
+def _finite(x) -> float | None:
+    return float(x) if x is not None and math.isfinite(float(x)) else None
+
+
+def _cams(ids: list[str]) -> str:
+    return f"camera {ids[0]}" if len(ids) == 1 else f"cameras {', '.join(ids)}"
+
+
+_KINDS = (("no board found", "no board found"), ("markers but no ChArUco corner", "markers not fitting the board"),
+          ("ChArUco corners (min_corners", "too few corners"), ("line", "corners on a line"),
+          ("edge-on", "board edge-on"), ("outlier", "outliers"), ("behind the camera", "pose behind the camera"))
+
+
+def _reject_summary(views: list[View]) -> str:
+    counts: dict[str, int] = {}
+    for v in views:
+        if v.reason:
+            kind = next((name for key, name in _KINDS if key in v.reason), v.reason.split("(")[0].strip())
+            counts[kind] = counts.get(kind, 0) + 1
+    if not counts:
+        return "none rejected"
+    return "rejected: " + ", ".join(f"{k} x{n}" for k, n in counts.items())
+
+
+def spec_hint(views: list[View]) -> str:
+    """A hint at the manifest's board spec when no photo of the whole capture fits it."""
+    if views and all(v.markers == 0 for v in views):
+        return "; no ArUco marker was found in any photo: check board.dictionary in capture.yaml"
+    if views and all(v.reason and "markers but no ChArUco corner" in v.reason for v in views if v.markers):
+        return ("; markers were found but never fit the board: check board.squares_x/squares_y/legacy_pattern "
+                "in capture.yaml")
+    return ""
+
+
+def _photos(n: int) -> str:
+    return f"{n} usable board photo{'' if n == 1 else 's'}"

@@ -1,0 +1,357 @@
+"""Stage sfm: camera poses with pycolmap (SIFT, matching, incremental or global mapping, BA).
+
+The cameras do not move between light patterns, so each camera contributes one image: its
+best-lit shot (from ingest), downscaled to `max_image_size` with the intrinsics scaled to match,
+masked to the garment. Calibrated intrinsics are held fixed. The model is put in an upright,
+centred frame (or the manifest's stage frame when it gives extrinsics for 3+ cameras).
+
+Outputs: `sparse/0/` (COLMAP binary), `cameras.json` (ours; OpenCV conventions), a
+nerfstudio-compatible `transforms.json`, and the feature images `images/CAM.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from pipeline.config import option
+from pipeline.errors import StageInputError
+from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+
+from .geometry import closest_point_to_lines, rotation_angle_deg, umeyama
+from .imaging import luminance, to_display_u8
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    max_image_size: int = option(1600)
+    """Longest image side for feature extraction; larger shots are downscaled (intrinsics scaled)."""
+    max_features: int = option(8192)
+    """SIFT features per image."""
+    feature_image: Literal["best_lit", "median"] = option("best_lit")
+    """Image each camera gives to SIFT: its best-lit shot, or the per-pixel median over its shots
+    (suppresses view-dependent highlights and glints, which do not match across views)."""
+    matching: Literal["auto", "exhaustive", "sequential"] = option("auto")
+    """Pair selection; auto is exhaustive up to `exhaustive_max_images` cameras (a ring of views
+    defeats sequential matching), sequential with loop closure beyond."""
+    guided_matching: Literal["never", "fallback", "always"] = option("fallback")
+    """Re-match each verified pair under its two-view geometry: more matches on small, plain
+    views, slightly less accurate poses on rich ones. `fallback` does it only when the first
+    model leaves cameras out (tiny: 12 of 12 registered instead of 7; small: not needed)."""
+    exhaustive_max_images: int = option(120)
+    """Largest rig matched exhaustively under `matching: auto`."""
+    mapper: Literal["incremental", "global"] = option("incremental")
+    """COLMAP's incremental mapper or the global (GLOMAP) one."""
+    refine_intrinsics: bool = option(False)
+    """Let bundle adjustment refine calibrated intrinsics (off: they are held fixed)."""
+    use_masks: bool = option(True)
+    """Extract features only on the garment (ingest masks, dilated)."""
+    peak_threshold: float = option(0.004)
+    """SIFT contrast threshold (COLMAP's default 0.0067 finds too few features on plain fabric)."""
+    min_inliers: int = option(15)
+    """Fewest verified matches to register an image (COLMAP's default 30 suits large photos)."""
+    seed: int = option(0)
+    """Random seed of COLMAP's RANSAC and mapper (results are deterministic for a seed)."""
+
+
+def _colmap_camera(intr: dict, scale: float) -> tuple[str, list[float]]:
+    """COLMAP camera model and parameters; COLMAP puts the first pixel's centre at (0.5, 0.5)."""
+    fx, fy = intr["fx"] * scale, intr["fy"] * scale
+    cx, cy = (intr["cx"] + 0.5) * scale, (intr["cy"] + 0.5) * scale
+    k1, k2, p1, p2, k3 = (list(intr["distortion"]) + [0.0] * 5)[:5]
+    if abs(k3) > 0:
+        return "FULL_OPENCV", [fx, fy, cx, cy, k1, k2, p1, p2, k3, 0.0, 0.0, 0.0]
+    return "OPENCV", [fx, fy, cx, cy, k1, k2, p1, p2]
+
+
+def _intrinsics_from_colmap(camera, scale: float) -> dict:
+    p = list(camera.params)
+    if camera.model_name in ("OPENCV", "FULL_OPENCV"):
+        fx, fy, cx, cy = p[:4]
+        dist = (p[4:8] + ([p[8]] if camera.model_name == "FULL_OPENCV" else [0.0]))
+    else:  # SIMPLE_RADIAL etc.: f, cx, cy, k
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+        dist = [p[3] if len(p) > 3 else 0.0, 0.0, 0.0, 0.0, 0.0]
+    return {"fx": fx / scale, "fy": fy / scale, "cx": cx / scale - 0.5, "cy": cy / scale - 0.5,
+            "distortion": [float(d) for d in dist]}
+
+
+class Sfm(Stage):
+    name = "sfm"
+    version = "1"
+    upstream = ("ingest", "calibrate")
+    config_class = SfmConfig
+
+    def skip_reason(self, capture, config):
+        if all(c.extrinsics is not None for c in capture.manifest.cameras):
+            return "extrinsics are given in the manifest for every camera"
+        return None
+
+    def inputs(self, capture, config) -> StageInputs:
+        m = capture.manifest
+        files = []
+        if m.ground_truth:
+            for name in ("cameras.json", "scene.json"):
+                rel = f"{m.ground_truth}/{name}"
+                if capture.path(rel).is_file():
+                    files.append(rel)
+        part = [{"id": c.id, "width": c.width, "height": c.height, "intrinsics": c.model_dump(mode="json")["intrinsics"],
+                 "extrinsics": c.model_dump(mode="json")["extrinsics"]} for c in m.cameras]
+        return StageInputs(files=tuple(files), manifest=part)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        import pycolmap
+
+        cfg = ctx.config
+        capture = ctx.capture
+        ingest = ctx.upstream["ingest"]
+        index = json.loads(ingest.artifact("index").read_text())
+        intrinsics = self._intrinsics(ctx)
+        work = ctx.out_dir / "colmap"
+        images_dir = ctx.out_dir / "images"
+        masks_dir = work / "masks"
+        for d in (work, images_dir, masks_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        database = work / "database.db"
+        scales: dict[str, float] = {}
+        names = []
+        for cam_id, entry in ctx.progress(index["cameras"].items(), total=len(index["cameras"]), desc="features"):
+            shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
+            if cfg.feature_image == "median":
+                image = np.median(shots, axis=0).astype(np.float32) / 65535.0
+            else:
+                image = shots[entry["best_shot"]].astype(np.float32) / 65535.0
+            gray = to_display_u8(luminance(image))
+            mask = cv2.imread(str(ingest.dir / entry["mask"]), cv2.IMREAD_GRAYSCALE)
+            scale = min(1.0, cfg.max_image_size / max(gray.shape))
+            if scale < 1.0:
+                size = (int(round(gray.shape[1] * scale)), int(round(gray.shape[0] * scale)))
+                gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+                mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+                scale = size[0] / entry["width"]
+            scales[cam_id] = scale
+            name = f"{cam_id}.png"
+            names.append(name)
+            cv2.imwrite(str(images_dir / name), gray)
+            cv2.imwrite(str(masks_dir / f"{name}.png"), cv2.dilate(mask, np.ones((9, 9), np.uint8)))
+            reader = pycolmap.ImageReaderOptions()
+            if cam_id in intrinsics:
+                reader.camera_model, params = _colmap_camera(intrinsics[cam_id], scale)
+                reader.camera_params = ",".join(f"{p:.12g}" for p in params)
+            else:
+                reader.camera_model = "OPENCV"
+            if cfg.use_masks:
+                reader.mask_path = str(masks_dir)
+            extraction = pycolmap.FeatureExtractionOptions()
+            extraction.num_threads = 1  # see _map: one thread, one answer
+            extraction.sift.max_num_features = cfg.max_features
+            extraction.sift.peak_threshold = cfg.peak_threshold
+            pycolmap.extract_features(database, images_dir, image_names=[name],
+                                      camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+                                      extraction_options=extraction, device=pycolmap.Device.cpu)
+        if len(names) < 2:
+            raise StageInputError("sfm needs at least two cameras with shots; add cameras or give extrinsics")
+        refine = cfg.refine_intrinsics or len(intrinsics) < len(names)
+        if refine and not cfg.refine_intrinsics:
+            ctx.say("some cameras have no calibration: their intrinsics are estimated by bundle adjustment")
+        model = None
+        for guided in {"never": [False], "always": [True], "fallback": [False, True]}[cfg.guided_matching]:
+            if model is not None:
+                if model.num_reg_images() == len(names):
+                    break
+                ctx.say(f"{len(names) - model.num_reg_images()} cameras did not register; "
+                        "matching again with guided matching")
+            self._match(pycolmap, cfg, ctx, database, len(names), guided)
+            models = self._map(pycolmap, cfg, ctx, database, images_dir, work / f"sparse{int(guided)}",
+                               len(names), refine)
+            best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
+            if best is not None and (model is None or best.num_reg_images() > model.num_reg_images()):
+                model = best
+        if model is None:
+            raise StageInputError("COLMAP registered no model: the views share too few features "
+                                  "(too little overlap or texture); add cameras or give extrinsics")
+        registered = {model.images[i].name[:-4]: model.images[i] for i in model.reg_image_ids()}
+        missing = sorted(set(index["cameras"]) - set(registered))
+        if missing:
+            ctx.say(f"not registered: {', '.join(missing)}")
+        frame = self._normalise_frame(pycolmap, model, registered, capture, ctx)
+        sparse_out = ctx.out_dir / "sparse" / "0"
+        sparse_out.mkdir(parents=True)
+        model.write(str(sparse_out))
+        cameras = self._cameras_json(model, registered, index, scales, intrinsics)
+        (ctx.out_dir / "cameras.json").write_text(json.dumps({"frame": frame, "cameras": cameras}, indent=1))
+        (ctx.out_dir / "transforms.json").write_text(json.dumps(_nerfstudio(cameras), indent=1))
+        for scratch in work.glob("sparse*"):
+            shutil.rmtree(scratch, ignore_errors=True)
+        shutil.rmtree(masks_dir, ignore_errors=True)
+        metrics = {"sfm.registered": len(registered), "sfm.images": len(names),
+                   "sfm.points3d": model.num_points3D(),
+                   "sfm.reproj_err_px": float(model.compute_mean_reprojection_error())}
+        metrics.update(self._ground_truth_metrics(ctx, cameras))
+        return StageResult(artifacts={"cameras": "cameras.json", "transforms": "transforms.json",
+                                      "model": "sparse/0", "images": "images", "database": "colmap/database.db"},
+                           metrics=metrics)
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    def _intrinsics(self, ctx: StageContext) -> dict[str, dict]:
+        """Per camera: calibrated intrinsics, else the manifest's; cameras with neither are absent."""
+        out = {}
+        for cam in ctx.capture.manifest.cameras:
+            if cam.intrinsics is not None:
+                i = cam.intrinsics
+                out[cam.id] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy, "distortion": list(i.distortion) or [0.0] * 5}
+        calib = ctx.upstream.get("calibrate")
+        if calib is not None and calib.available:
+            data = json.loads(calib.artifact("intrinsics").read_text())
+            for cam_id, c in data["cameras"].items():
+                out[cam_id] = {k: c[k] for k in ("fx", "fy", "cx", "cy", "distortion")}
+        elif calib is not None:
+            ctx.skip_substep("calibrated intrinsics", f"calibrate was {calib.status}: {calib.reason}")
+        return out
+
+    @staticmethod
+    def _match(pycolmap, cfg, ctx, database, n_images: int, guided: bool) -> None:
+        if guided:  # start from a clean slate: guided matching re-verifies every pair
+            db = pycolmap.Database.open(str(database))
+            db.clear_matches()
+            db.clear_two_view_geometries()
+            db.close()
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1  # see _map: one thread, one answer
+        matching.guided_matching = guided
+        mode = cfg.matching
+        if mode == "auto":
+            mode = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+        ctx.say(f"matching {n_images} images ({mode}{', guided' if guided else ''})")
+        if mode == "exhaustive":
+            pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.loop_detection = False
+            pairing.overlap = 10
+            pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                                      device=pycolmap.Device.cpu)
+
+    @staticmethod
+    def _map(pycolmap, cfg, ctx, database, images_dir, out, n_images, refine):
+        out.mkdir(parents=True, exist_ok=True)
+        if cfg.mapper == "global":
+            options = pycolmap.GlobalPipelineOptions()
+            options.num_threads = 1  # deterministic, as for the incremental mapper
+            options.random_seed = cfg.seed
+            ctx.say("global mapping")
+            return pycolmap.global_mapping(database, images_dir, out, options)
+        options = pycolmap.IncrementalPipelineOptions()
+        # One thread in extraction, matching and mapping: with two, the poses differed from run
+        # to run (measured up to 1.5° worst camera on tiny); a cache needs one answer per key.
+        options.num_threads = 1
+        options.random_seed = cfg.seed
+        options.min_model_size = min(3, n_images)
+        options.mapper.abs_pose_min_num_inliers = cfg.min_inliers
+        options.mapper.init_min_num_inliers = max(2 * cfg.min_inliers, 30)
+        options.ba_refine_focal_length = refine
+        options.ba_refine_extra_params = refine
+        options.ba_refine_principal_point = False
+        options.mapper.abs_pose_refine_focal_length = refine
+        options.mapper.abs_pose_refine_extra_params = refine
+        ctx.say(f"incremental mapping ({'refining' if refine else 'holding'} intrinsics)")
+        return pycolmap.incremental_mapping(database, images_dir, out, options)
+
+    @staticmethod
+    def _normalise_frame(pycolmap, model, registered, capture, ctx) -> dict:
+        """Move the model into the stage frame (3+ cameras with manifest extrinsics) or into an
+        upright frame centred where the optical axes meet, scaled to unit mean camera distance."""
+        centres = {k: img.projection_center() for k, img in registered.items()}
+        given = {c.id: c.extrinsics for c in capture.manifest.cameras if c.extrinsics is not None and c.id in centres}
+        if len(given) >= 3:
+            src = np.array([centres[k] for k in given])
+            dst = np.array([-np.array(e.rotation_matrix()).T @ np.array(e.t) for e in given.values()])
+            s, R, t = umeyama(src, dst)
+            description = f"stage frame of the manifest (fitted to {len(given)} cameras' given extrinsics), metric"
+        else:
+            ids = list(centres)
+            axes = np.array([registered[k].cam_from_world().rotation.matrix()[2] for k in ids])
+            origins = np.array([centres[k] for k in ids])
+            centre = closest_point_to_lines(origins, axes) if len(ids) >= 2 else origins.mean(axis=0)
+            up = -np.mean([registered[k].cam_from_world().rotation.matrix()[1] for k in ids], axis=0)
+            up /= np.linalg.norm(up)
+            x = origins[0] - centre
+            x -= x.dot(up) * up
+            x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(up, x), up])  # rows: new axes in old coordinates
+            s = 1.0 / max(np.mean(np.linalg.norm(origins - centre, axis=1)), 1e-12)
+            t = -s * R @ centre
+            description = ("upright (+z = mean camera up), centred where the optical axes meet, "
+                           "unit = mean camera distance; not metric")
+            ctx.say("no stage frame in the manifest: poses are in a normalised frame (" + description + ")")
+        model.transform(pycolmap.Sim3d(float(s), pycolmap.Rotation3d(R), t))
+        return {"description": description, "scale": float(s), "rotation": R.tolist(), "translation": list(map(float, t))}
+
+    @staticmethod
+    def _cameras_json(model, registered, index, scales, intrinsics) -> dict:
+        cameras = {}
+        for cam_id, entry in index["cameras"].items():
+            record = {"registered": cam_id in registered, "width": entry["width"], "height": entry["height"]}
+            if cam_id in registered:
+                image = registered[cam_id]
+                pose = image.cam_from_world()
+                R = pose.rotation.matrix()
+                t = np.asarray(pose.translation)
+                intr = _intrinsics_from_colmap(model.cameras[image.camera_id], scales[cam_id])
+                record.update(intr)
+                record.update({"R": R.tolist(), "t": t.tolist(), "center": (-R.T @ t).tolist()})
+            elif cam_id in intrinsics:
+                record.update(intrinsics[cam_id])
+            cameras[cam_id] = record
+        return cameras
+
+    @staticmethod
+    def _ground_truth_metrics(ctx, cameras) -> dict:
+        gt_dir = ctx.capture.manifest.ground_truth
+        rel = f"{gt_dir}/cameras.json" if gt_dir else None
+        if not rel or rel not in ctx.declared_inputs:
+            ctx.skip_substep("pose accuracy", "the capture has no ground-truth cameras")
+            return {}
+        gt = json.loads(ctx.input_path(rel).read_text())
+        scene_rel = f"{gt_dir}/scene.json"
+        diag = json.loads(ctx.input_path(scene_rel).read_text())["bbox_diagonal"] if scene_rel in ctx.declared_inputs else None
+        ids = [k for k, c in cameras.items() if c["registered"] and k in gt]
+        if len(ids) < 3:
+            ctx.skip_substep("pose accuracy", f"only {len(ids)} cameras registered (3 needed to align)")
+            return {}
+        est_c = np.array([cameras[k]["center"] for k in ids])
+        gt_c = np.array([gt[k]["center"] for k in ids])
+        s, Ra, ta = umeyama(est_c, gt_c)
+        rot_err = [rotation_angle_deg(np.array(cameras[k]["R"]) @ Ra.T @ np.array(gt[k]["R"]).T) for k in ids]
+        aligned = (s * (Ra @ est_c.T)).T + ta
+        norm = diag or float(np.linalg.norm(gt_c.max(axis=0) - gt_c.min(axis=0)))
+        centre_err = np.linalg.norm(aligned - gt_c, axis=1) / norm
+        return {"sfm.rot_err_deg_median": float(np.median(rot_err)), "sfm.rot_err_deg_max": float(np.max(rot_err)),
+                "sfm.center_err_rel_median": float(np.median(centre_err)),
+                "sfm.center_err_rel_max": float(np.max(centre_err))}
+
+
+def _nerfstudio(cameras: dict) -> dict:
+    """transforms.json as nerfstudio reads it: camera-to-world in OpenGL axes, per-frame intrinsics."""
+    frames = []
+    for cam_id, c in cameras.items():
+        if not c["registered"]:
+            continue
+        w2c = np.eye(4)
+        w2c[:3, :3] = np.array(c["R"])
+        w2c[:3, 3] = np.array(c["t"])
+        c2w = np.linalg.inv(w2c)
+        c2w[:3, 1:3] *= -1  # OpenCV (y down, z forward) → OpenGL (y up, z back)
+        k1, k2, p1, p2 = c["distortion"][:4]
+        frames.append({"file_path": f"images/{cam_id}.png", "transform_matrix": c2w.tolist(),
+                       "fl_x": c["fx"], "fl_y": c["fy"], "cx": c["cx"] + 0.5, "cy": c["cy"] + 0.5,
+                       "w": c["width"], "h": c["height"], "k1": k1, "k2": k2, "p1": p1, "p2": p2})
+    return {"camera_model": "OPENCV", "frames": frames}

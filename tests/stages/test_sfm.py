@@ -1,0 +1,114 @@
+"""Stage sfm: poses of the tiny rig with pycolmap, exports, the RAW path and degenerate rigs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.cli import main
+from pipeline.registry import default_registry
+
+SFM_STAGES = "ingest,calibrate,sfm"
+
+
+def run_to_sfm(capture: Path, work: Path, capsys, *args: str, expect: int = 0) -> tuple[dict, dict, str]:
+    code = main(["run", str(capture), "--work", str(work), "--json", "--only", SFM_STAGES, *args],
+                registry=default_registry())
+    out, err = capsys.readouterr()
+    assert code == expect, err
+    stages = json.loads(out)["stages"] if out.strip() else {}
+    metrics_path = work / "report" / "metrics.json"
+    metrics = json.loads(metrics_path.read_text())["metrics"] if metrics_path.exists() else {}
+    return stages, metrics, err
+
+
+@pytest.fixture(scope="module")
+def tiny_sfm(tiny_capture, tmp_path_factory):
+    work = tmp_path_factory.mktemp("sfm") / "work"
+    code = main(["run", str(tiny_capture), "--work", str(work), "--json", "--only", SFM_STAGES],
+                registry=default_registry())
+    assert code == 0
+    return work
+
+
+def test_tiny_rig_registers_with_small_pose_error(tiny_sfm):
+    metrics = json.loads((tiny_sfm / "report" / "metrics.json").read_text())["metrics"]
+    assert metrics["sfm.registered"] == metrics["sfm.images"] == 16
+    # tiny is 480x360 with about 700 SIFT features per view: measured 0.5-0.9° median and
+    # 1.5-3.0° worst camera on seed 0 (PNG and DNG); `small` is the set held to the 0.1° target.
+    assert metrics["sfm.rot_err_deg_median"] < 1.2
+    assert metrics["sfm.rot_err_deg_max"] < 4.0
+    assert metrics["sfm.center_err_rel_median"] < 0.03
+
+
+def test_outputs_are_consistent_colmap_ours_and_nerfstudio(tiny_sfm):
+    import pycolmap
+
+    folder = next((tiny_sfm / "stages" / "sfm").iterdir())
+    model = pycolmap.Reconstruction(str(folder / "sparse" / "0"))
+    cameras = json.loads((folder / "cameras.json").read_text())["cameras"]
+    transforms = json.loads((folder / "transforms.json").read_text())
+    assert model.num_reg_images() == len(transforms["frames"]) == sum(c["registered"] for c in cameras.values())
+    for frame in transforms["frames"]:
+        cam_id = Path(frame["file_path"]).stem
+        c = cameras[cam_id]
+        c2w = np.array(frame["transform_matrix"])
+        c2w[:3, 1:3] *= -1  # back to OpenCV axes
+        assert np.allclose(np.linalg.inv(c2w)[:3, :3], c["R"], atol=1e-9)
+        assert np.allclose(np.linalg.inv(c2w)[:3, 3], c["t"], atol=1e-9)
+        image = model.find_image_with_name(f"{cam_id}.png")
+        assert np.allclose(image.cam_from_world().rotation.matrix(), c["R"], atol=1e-9)
+        assert (folder / frame["file_path"]).is_file()
+    # The normalised frame: +z is the rig's up, cameras about one unit from the centre.
+    centres = np.array([c["center"] for c in cameras.values() if c["registered"]])
+    assert abs(np.mean(np.linalg.norm(centres, axis=1)) - 1.0) < 1e-6
+    ups = np.array([-np.array(c["R"])[1] for c in cameras.values() if c["registered"]])
+    assert np.mean(ups, axis=0)[2] > 0.9
+
+
+def test_raw_capture_gives_the_same_poses(tiny_raw_capture, tiny_sfm, tmp_path, capsys):
+    _, metrics, _ = run_to_sfm(tiny_raw_capture, tmp_path / "work", capsys)
+    png = json.loads((tiny_sfm / "report" / "metrics.json").read_text())["metrics"]
+    assert metrics["sfm.registered"] == png["sfm.registered"]
+    # Demosaicing costs accuracy (measured on seed 0: rotation 0.96° vs 0.63° median, focal error
+    # 0.0071 vs 0.0017): the same poses within half a degree, the same focal length within 1 %.
+    assert metrics["sfm.rot_err_deg_median"] < png["sfm.rot_err_deg_median"] + 0.5
+    assert metrics["calibrate.focal_rel_err"] < 0.01
+
+
+def _sub_capture(source: Path, target: Path, cameras: list[str]) -> Path:
+    """A copy of `source` keeping only some cameras (their shots, board shots and ground truth)."""
+    shutil.copytree(source, target, ignore=shutil.ignore_patterns(".pipeline"))
+    manifest = yaml.safe_load((target / "capture.yaml").read_text())
+    manifest["cameras"] = [c for c in manifest["cameras"] if c["id"] in cameras]
+    manifest["shots"] = [s for s in manifest["shots"] if s["camera"] in cameras]
+    manifest["calibration"] = [c for c in manifest["calibration"] if c["camera"] in cameras]
+    manifest["split"]["test_cameras"] = []
+    (target / "capture.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return target
+
+
+def test_two_cameras_facing_each_other_fail_clearly(tiny_capture, tmp_path, capsys):
+    capture = _sub_capture(tiny_capture, tmp_path / "pair", ["cam00", "cam08"])  # 180° apart
+    stages, metrics, err = run_to_sfm(capture, tmp_path / "work", capsys, expect=2)
+    assert "error: stage sfm: COLMAP registered no model" in err.strip().splitlines()[-1]
+    assert "add cameras or give extrinsics" in err
+
+
+def test_given_extrinsics_skip_sfm(tiny_capture, tmp_path, capsys):
+    capture = tmp_path / "posed"
+    shutil.copytree(tiny_capture, capture, ignore=shutil.ignore_patterns(".pipeline"))
+    manifest = yaml.safe_load((capture / "capture.yaml").read_text())
+    gt = json.loads((capture / "ground_truth" / "cameras.json").read_text())
+    for cam in manifest["cameras"]:
+        cam["extrinsics"] = {"R": gt[cam["id"]]["R"], "t": gt[cam["id"]]["t"]}
+    (capture / "capture.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    assert main(["run", str(capture), "--work", str(tmp_path / "w"), "--dry-run", "--only", SFM_STAGES],
+                registry=default_registry()) == 0
+    out = capsys.readouterr().out
+    assert "sfm          skip       extrinsics are given in the manifest for every camera" in out
