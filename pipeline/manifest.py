@@ -364,7 +364,7 @@ def _check_references(m: Manifest, source: str) -> None:
     _id_index(m.materials, "material", "materials", source)
 
     for i, pattern in enumerate(m.patterns):
-        for light_id, weight in pattern.weights.items():
+        for light_id in pattern.weights:
             if light_id not in lights:
                 raise _unknown(source, f"patterns[{i}].weights.{light_id}", "light", light_id, lights, "lights")
     files_seen: dict[str, str] = {}

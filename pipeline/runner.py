@@ -10,7 +10,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, TextIO
 
 from .cache import WorkStore, explain_change, key_of, make_key_material
 from .config import ResolvedConfig, config_to_dict

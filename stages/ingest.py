@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -89,7 +88,7 @@ class Ingest(Stage):
                                                   shape=(len(shots), cam.height, cam.width, 3))
                 lum_max = np.zeros((cam.height, cam.width), np.float32)
                 records = []
-                decoded = pool.map(lambda s: (s, self._decode(ctx, s.file, s.encoding, cam)), shots)
+                decoded = pool.map(lambda s, cam=cam: (s, self._decode(ctx, s.file, s.encoding, cam)), shots)
                 for i, (shot, image) in enumerate(decoded):
                     array[i] = np.round(np.clip(image, 0.0, 1.0) * ARRAY_SCALE).astype(np.uint16)
                     lum = luminance(image)
@@ -136,7 +135,7 @@ class Ingest(Stage):
         try:
             image = decode_image(ctx.input_path(rel), encoding)
         except ImageDecodeError as exc:
-            raise StageInputError(f"{rel}: {exc}; re-export or replace the file, or remove it from capture.yaml")
+            raise StageInputError(f"{rel}: {exc}; re-export or replace the file, or remove it from capture.yaml") from None
         h, w = image.shape[:2]
         if (w, h) != (cam.width, cam.height):
             raise StageInputError(f"{rel} is {w}x{h}, but camera {cam.id} is {cam.width}x{cam.height} in "
