@@ -97,21 +97,11 @@ class Registry:
 
 
 def default_registry() -> Registry:
-    """The installed stages (entry points) with the shipped presets in `configs/`."""
-    stages = []
-    for entry in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-        stage_class = entry.load()
-        stages.append(stage_class())
+    """The installed stages (entry points, in their declared order) with the presets in `configs/`."""
+    stages = [entry.load()() for entry in metadata.entry_points(group=ENTRY_POINT_GROUP)]
     presets = Path(str(resources.files("configs")))
     registry = Registry(presets_dir=presets)
-    for stage in _in_declared_order(stages):
+    for stage in stages:
         registry.add(stage)
     registry.check()
     return registry
-
-
-def _in_declared_order(stages: list[Stage]) -> list[Stage]:
-    """Register in dependency order so that `order()` follows the DAG of DESIGN.md."""
-    by_name = {s.name: s for s in stages}
-    sorter = graphlib.TopologicalSorter({s.name: [u for u in s.upstream if u in by_name] for s in stages})
-    return [by_name[n] for n in sorter.static_order()]
