@@ -7,7 +7,8 @@ run leaves no orphan that could publish into the cache behind the next run's bac
 
 Why spawn, not fork: a forked child inherits thread pools (OpenCV, OpenMP, torch) without their
 threads; cv2.setNumThreads then hangs for good (measured), and torch is not fork-safe either.
-A spawned child starts clean at the cost of one interpreter start-up (~0.2 s).
+A spawned child starts clean at the cost of one interpreter start-up with our imports (measured
+0.3-0.4 s for `import pipeline.executor, pipeline.manifest, stages.sfm`).
 """
 
 from __future__ import annotations

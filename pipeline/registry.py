@@ -97,7 +97,8 @@ class Registry:
 
 
 def default_registry() -> Registry:
-    """The installed stages (entry points, in their declared order) with the presets in `configs/`."""
+    """The installed stages (entry points, in metadata order: setuptools sorts them by name) with the
+    presets in `configs/`; `order()` then follows the DAG."""
     stages = [entry.load()() for entry in metadata.entry_points(group=ENTRY_POINT_GROUP)]
     presets = Path(str(resources.files("configs")))
     registry = Registry(presets_dir=presets)

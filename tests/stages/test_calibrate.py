@@ -1,8 +1,9 @@
 """calibrate: ChArUco intrinsics per camera / shared-lens group, through the real CLI.
 
-Tolerances come from measurements on tiny captures (12 cameras 480x360, 5 board photos each;
+Tolerances come from measurements on an earlier tiny (12 cameras 480x360, 5 board photos each;
 seeds 0, 1, 2): worst camera focal error 0.26 / 0.27 / 0.21 %, principal point 1.3 / 1.8 /
-1.8 px, reprojection RMS 0.051 / 0.044 / 0.047 px. (Tiny's five small photos pin the lens down
+1.8 px, reprojection RMS 0.051 / 0.044 / 0.047 px; today's tiny (16 cameras, 4 photos, seed 0)
+measures 0.17 %, 0.98 px, 0.051 px. (Tiny's few small photos pin the lens down
 far less than `small`'s ten: 0.07 %, 0.44 px, 0.024 px.) The bounds leave 2-4x headroom over the
 worst of those while the detector's corners without our refinement (seed 0: 0.52 %, 6.7 px,
 0.11 px RMS) fail the principal-point bound.
