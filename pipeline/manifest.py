@@ -163,6 +163,16 @@ class Light(_Model):
         return self
 
 
+class BoardPose(Extrinsics):
+    """Where the board sat in the stage frame for some calibration shots (a fixed mount or an
+    indexed turntable): X_stage = R · X_board + t. Board frame: OpenCV's ChArUco object frame
+    (origin at the outer corner of the first square, x along squares_x, y along squares_y, z
+    into the board). Shots of a posed board tie the cameras to the stage frame (where the
+    lights are) and give metric scale."""
+
+    id: Id
+
+
 class Board(_Model):
     """A ChArUco calibration board as printed."""
 
@@ -173,6 +183,8 @@ class Board(_Model):
     marker_size: PositiveFloat
     dictionary: str
     legacy_pattern: bool = False
+    stage_poses: tuple[BoardPose, ...] = Field(
+        default=(), description="board poses in the stage frame, referenced by calibration[].board_pose")
 
     @model_validator(mode="after")
     def _sizes(self) -> "Board":
@@ -194,6 +206,8 @@ class CalibrationShot(_Model):
     file: RelPath
     camera: Id
     encoding: Encoding = "auto"
+    board_pose: Id | None = Field(
+        default=None, description="id of the board's stage pose (board.stage_poses) in this shot, if known")
 
 
 class Material(_Model):
@@ -384,6 +398,11 @@ def _check_references(m: Manifest, source: str) -> None:
     if m.calibration and m.board is None:
         raise ManifestError(source, "board", "calibration shots are listed but no board is described",
                             "add the ChArUco board spec under 'board'")
+    board_poses = _id_index(m.board.stage_poses, "board pose", "board.stage_poses", source) if m.board else {}
+    for i, cal in enumerate(m.calibration):
+        if cal.board_pose is not None and cal.board_pose not in board_poses:
+            raise _unknown(source, f"calibration[{i}].board_pose", "board pose", cal.board_pose, board_poses,
+                           "board.stage_poses")
     for name, ids, index, section in (("test_cameras", m.split.test_cameras, cameras, "cameras"),
                                       ("test_patterns", m.split.test_patterns, patterns, "patterns")):
         for j, value in enumerate(ids):

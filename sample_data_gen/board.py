@@ -171,3 +171,35 @@ def board_corners_in_image(cam: Camera, spec: BoardSpec, R_bc: np.ndarray, t_bc:
     rvec, _ = cv2.Rodrigues(R_bc)
     uv, _ = cv2.projectPoints(corners, rvec, t_bc, cam.K, cam.dist)
     return uv.reshape(-1, 2)
+
+
+def stage_board_pose(spec: BoardSpec, azimuth: float, tilt: float, centre=(0.0, 0.0, 0.0)):
+    """Board-to-stage (R, t) of a board standing at `centre` and facing the horizontal direction
+    `azimuth` (radians), leaned back by `tilt` (radians) so the ring above sees it too; the
+    printed image reads upright to a camera in front of it."""
+    normal = np.array([np.cos(tilt) * np.cos(azimuth), np.cos(tilt) * np.sin(azimuth), np.sin(tilt)])
+    z = -normal  # board z points into the board, away from the cameras in front of it
+    up = np.array([0.0, 0.0, 1.0])
+    y = -(up - up.dot(z) * z)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], axis=1)  # columns: board axes in stage coordinates
+    w, h = spec.size
+    t = np.asarray(centre, dtype=np.float64) - R @ np.array([w / 2, h / 2, 0.0])
+    return R, t
+
+
+def sees_board(cam: Camera, spec: BoardSpec, R_bs: np.ndarray, t_bs: np.ndarray, max_angle_deg: float = 55.0,
+               min_inside: float = 0.9) -> bool:
+    """Whether `cam` sees the posed board well enough for corner detection: front side within
+    `max_angle_deg` of head-on and most corners inside the frame."""
+    w, h = spec.size
+    centre = R_bs @ np.array([w / 2, h / 2, 0.0]) + t_bs
+    towards = cam.center - centre
+    towards /= np.linalg.norm(towards)
+    if -R_bs[:, 2].dot(towards) < np.cos(np.radians(max_angle_deg)):
+        return False
+    R_bc, t_bc = cam.R @ R_bs, cam.R @ t_bs + cam.t
+    uv = board_corners_in_image(cam, spec, R_bc, t_bc)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)
+    return bool(inside.mean() >= min_inside)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .board import BoardSpec, BoardTexture, random_board_pose, render_board
+from .board import BoardSpec, BoardTexture, random_board_pose, render_board, sees_board, stage_board_pose
 from .fabrics import FABRIC_KINDS, Fabric, appearance, brdf_cos, random_fabric
 from .garment import REGION_SLOTS, Drape, build_mesh, write_ply
 from .render import GroundTruthView, SceneModel, ground_truth_view, make_raycaster, pattern_weight, shade_light, trace_view
@@ -51,7 +51,16 @@ class LightStageScene:
     """(time s, pattern id) of the dynamic-lighting sequence, shot by the first test camera."""
     board: BoardSpec
     board_poses: dict[str, list[tuple[np.ndarray, np.ndarray]]]
+    """Per camera: board-to-camera (R, t) of its intrinsics shots."""
+    stage_poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    """Board-to-stage (R, t) of the turntable poses (written to the manifest)."""
+    frame_views: dict[str, list[str]]
+    """Per camera: the turntable poses it photographs."""
     sensor: SensorModel = field(default_factory=SensorModel)
+
+    def board_to_camera(self, cam: Camera, pose_id: str) -> tuple[np.ndarray, np.ndarray]:
+        R_bs, t_bs = self.stage_poses[pose_id]
+        return cam.R @ R_bs, cam.R @ t_bs + cam.t
 
     @property
     def all_lights(self) -> dict[str, Light]:
@@ -112,10 +121,22 @@ def build_scene(size: str = "tiny", seed: int = 0) -> LightStageScene:
     board = BoardSpec()
     board_poses = {cam.id: [random_board_pose(rng, cam, board, k, spec.board_shots) for k in range(spec.board_shots)]
                    for cam in cameras}
+    # The turntable poses draw from their own stream so that adding them left every earlier draw
+    # (and so the garment, rig and lights of a seed) unchanged.
+    frame_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 20261215]))
+    offset = frame_rng.uniform(0, 2 * np.pi)
+    stage_poses = {}
+    for k in range(spec.frame_poses):
+        azimuth = offset + 2 * np.pi * k / spec.frame_poses
+        tilt = np.radians(15.0 + frame_rng.uniform(-3, 3))
+        stage_poses[f"turntable_{k:02d}"] = stage_board_pose(board, azimuth, tilt, centre=frame_rng.normal(0, 0.02, 3))
+    frame_views = {cam.id: [pid for pid, (R, t) in stage_poses.items() if sees_board(cam, board, R, t)]
+                   for cam in cameras}
     slot_fabric = {slot: fabrics[int(assignment[i])].name for i, slot in enumerate(REGION_SLOTS)}
     return LightStageScene(spec=spec, seed=int(seed), model=model, slot_fabric=slot_fabric, cameras=cameras,
                            lights=lights, spots=spots, patterns=patterns, test_cameras=test_cameras,
-                           test_patterns=test_patterns, dynamic=dynamic, board=board, board_poses=board_poses)
+                           test_patterns=test_patterns, dynamic=dynamic, board=board, board_poses=board_poses,
+                           stage_poses=stage_poses, frame_views=frame_views)
 
 
 @dataclass
@@ -236,6 +257,13 @@ def generate(out_dir: Path | str, size: str = "tiny", seed: int = 0, raw: bool =
                 name = _write_image(writer, pending, tmp / "calibration" / cam.id / f"board_{k:02d}", noisy,
                                     image_format, raw)
                 calibration.append({"file": f"calibration/{cam.id}/{name}", "camera": cam.id})
+            for k, pose_id in enumerate(scene.frame_views[cam.id]):
+                R_bc, t_bc = scene.board_to_camera(cam, pose_id)
+                light_rng = _shot_rng(seed, 4, cam_index[cam.id], k)
+                clean = render_board(cam, texture, R_bc, t_bc, spec.board_supersample, light_rng)
+                noisy = scene.sensor.capture(clean * 0.9, _shot_rng(seed, 5, cam_index[cam.id], k))
+                name = _write_image(writer, pending, tmp / "calibration" / cam.id / pose_id, noisy, image_format, raw)
+                calibration.append({"file": f"calibration/{cam.id}/{name}", "camera": cam.id, "board_pose": pose_id})
             bar.update(1)
             for future in pending:  # surface write errors; keeps at most one camera in flight
                 future.result()
@@ -279,6 +307,9 @@ def _write_scene_ground_truth(folder: Path, scene: LightStageScene, exposure: fl
         for k, (R_bc, t_bc) in enumerate(scene.board_poses[cam.id]):
             board_poses[f"{cam.id}/board_{k:02d}"] = {"R_board_to_camera": R_bc.tolist(),
                                                        "t_board_to_camera": t_bc.tolist()}
+        for pose_id in scene.frame_views[cam.id]:
+            R_bc, t_bc = scene.board_to_camera(cam, pose_id)
+            board_poses[f"{cam.id}/{pose_id}"] = {"R_board_to_camera": R_bc.tolist(), "t_board_to_camera": t_bc.tolist()}
     info = {
         "seed": scene.seed, "size": scene.spec.name, "length_unit": "m", "exposure": exposure,
         "sensor": scene.sensor.to_json(),
@@ -307,7 +338,9 @@ def _manifest(scene: LightStageScene, shots: list[dict], calibration: list[dict]
         "cameras": [{"id": c.id, "width": c.width, "height": c.height} for c in scene.cameras],
         "lights": [light_entry(light) for light in [*scene.lights, *scene.spots]],
         "patterns": [{"id": p, "weights": w} for p, w in scene.patterns.items()],
-        "board": scene.board.to_manifest(),
+        "board": {**scene.board.to_manifest(), "stage_poses": [
+            {"id": pid, "R": [[round(float(x), 9) for x in row] for row in R], "t": [round(float(x), 9) for x in t]}
+            for pid, (R, t) in scene.stage_poses.items()]},
         "calibration": calibration,
         "materials": [{"id": f.name, "name": f.name, "swatch": f"swatches/{f.name}.png"} for f in scene.model.fabrics],
         "shots": shots,

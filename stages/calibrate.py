@@ -129,7 +129,7 @@ class View:
 
 class Calibrate(Stage):
     name = "calibrate"
-    version = "1"
+    version = "2"
     upstream = ()
     config_class = CalibrateConfig
 
@@ -225,8 +225,11 @@ class Calibrate(Stage):
 
         metrics = self._metrics(ctx, cameras_out)
         (ctx.out_dir / "intrinsics.json").write_text(json.dumps({"cameras": cameras_out}, indent=2, allow_nan=False))
-        detections = {"board": m.board.model_dump(mode="json"),
-                      "shots": [_view_json(views[i]) for i in shot_indices]}
+        # Shots of the board at a known stage pose (board.stage_poses) go to sfm as control
+        # points: their corners' stage coordinates tie the cameras to the stage frame.
+        shots_json = [{**_view_json(views[i]), "board_pose": m.calibration[i].board_pose} for i in shot_indices]
+        detections = {"board": m.board.model_dump(mode="json"), "shots": shots_json,
+                      "stage_poses": {p.id: {"R": p.rotation_matrix(), "t": list(p.t)} for p in m.board.stage_poses}}
         (ctx.out_dir / "detections.json").write_text(json.dumps(detections, allow_nan=False))
         return StageResult(artifacts={"intrinsics": "intrinsics.json", "detections": "detections.json"},
                            metrics=metrics)
@@ -643,7 +646,8 @@ def _view_json(v: View) -> dict:
            "corners_dropped": v.corners_dropped,
            "used": v.reason is None, "reason": v.reason, "rms_px": _finite(v.rms_px),
            "tilt_deg": _finite(v.tilt_deg), "ids": [int(i) for i in v.ids],
-           "image_points": [[round(float(x), 4), round(float(y), 4)] for x, y in v.image_points]}
+           "image_points": [[round(float(x), 4), round(float(y), 4)] for x, y in v.image_points],
+           "object_points": [[float(c) for c in p] for p in v.object_points]}
     if v.reason is None and v.rvec is not None:
         R, _ = cv2.Rodrigues(v.rvec)
         out["board_to_camera"] = {"R": R.tolist(), "t": v.tvec.tolist()}

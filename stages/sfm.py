@@ -2,8 +2,10 @@
 
 The cameras do not move between light patterns, so each camera contributes one image: its
 best-lit shot (from ingest), downscaled to `max_image_size` with the intrinsics scaled to match,
-masked to the garment. Calibrated intrinsics are held fixed. The model is put in an upright,
-centred frame (or the manifest's stage frame when it gives extrinsics for 3+ cameras).
+masked to the garment. Calibrated intrinsics are held fixed. The model is put in the metric
+stage frame when 3+ cameras photographed the board at a known stage pose (those corners then
+also refine the poses as fixed control points) or when the manifest gives extrinsics for 3+
+cameras; otherwise in an upright, centred, normalised frame. `cameras.json` says which.
 
 Outputs: `sparse/0/` (COLMAP binary), `cameras.json` (ours; OpenCV conventions), a
 nerfstudio-compatible `transforms.json`, and the feature images `images/CAM.png`.
@@ -55,6 +57,14 @@ class SfmConfig:
     """SIFT contrast threshold (COLMAP's default 0.0067 finds too few features on plain fabric)."""
     min_inliers: int = option(15)
     """Fewest verified matches to register an image (COLMAP's default 30 suits large photos)."""
+    use_board_frame: bool = option(True)
+    """Use board shots at known stage poses (manifest board.stage_poses) as control points: the
+    model goes to the stage frame (where the lights are), metric, and a bundle adjustment with
+    the control points held fixed refines the poses."""
+    control_weight: int = option(16)
+    """Weight of each board-corner observation against a SIFT observation in the adjustment
+    (inverse variance: on small, SIFT residuals are 0.31 px RMS and corner residuals 0.06 px, a
+    ratio of 27; 16 gave 0.030° median rotation error, 1 gave 0.063°, 64 gave 0.024°)."""
     seed: int = option(0)
     """Random seed of COLMAP's RANSAC and mapper (results are deterministic for a seed)."""
 
@@ -84,7 +94,7 @@ def _intrinsics_from_colmap(camera, scale: float) -> dict:
 
 class Sfm(Stage):
     name = "sfm"
-    version = "1"
+    version = "2"
     upstream = ("ingest", "calibrate")
     config_class = SfmConfig
 
@@ -180,7 +190,9 @@ class Sfm(Stage):
         missing = sorted(set(index["cameras"]) - set(registered))
         if missing:
             ctx.say(f"not registered: {', '.join(missing)}")
-        frame = self._normalise_frame(pycolmap, model, registered, capture, ctx)
+        frame = self._board_frame(pycolmap, model, registered, scales, intrinsics, ctx)
+        if frame is None:
+            frame = self._normalise_frame(pycolmap, model, registered, capture, ctx)
         sparse_out = ctx.out_dir / "sparse" / "0"
         sparse_out.mkdir(parents=True)
         model.write(str(sparse_out))
@@ -190,10 +202,11 @@ class Sfm(Stage):
         for scratch in work.glob("sparse*"):
             shutil.rmtree(scratch, ignore_errors=True)
         shutil.rmtree(masks_dir, ignore_errors=True)
+        model.update_point_3d_errors()
         metrics = {"sfm.registered": len(registered), "sfm.images": len(names),
                    "sfm.points3d": model.num_points3D(),
                    "sfm.reproj_err_px": float(model.compute_mean_reprojection_error())}
-        metrics.update(self._ground_truth_metrics(ctx, cameras))
+        metrics.update(self._ground_truth_metrics(ctx, cameras, frame))
         return StageResult(artifacts={"cameras": "cameras.json", "transforms": "transforms.json",
                                       "model": "sparse/0", "images": "images", "database": "colmap/database.db"},
                            metrics=metrics)
@@ -264,6 +277,139 @@ class Sfm(Stage):
         ctx.say(f"incremental mapping ({'refining' if refine else 'holding'} intrinsics)")
         return pycolmap.incremental_mapping(database, images_dir, out, options)
 
+    def _board_frame(self, pycolmap, model, registered, scales, intrinsics, ctx) -> dict | None:
+        """Put the model in the stage frame, metric, from board shots at known stage poses.
+
+        Each posed board corner is a control point with known stage coordinates. A Sim3 from the
+        cameras' SfM centres to their PnP centres against those points gives the frame; a bundle
+        adjustment with the control points held constant then refines every pose: the corners span
+        the image, which the garment's features do not, and that pins the rotation-translation
+        trade-off a narrow field of view leaves loose. None when fewer than 3 registered cameras
+        see a posed board."""
+        cfg: SfmConfig = ctx.config
+        calib = ctx.upstream.get("calibrate")
+        if calib is None or not calib.available:
+            return None
+        detections = json.loads(calib.artifact("detections").read_text())
+        poses = detections.get("stage_poses") or {}
+        if not poses:
+            return None
+        if not cfg.use_board_frame:
+            ctx.skip_substep("stage frame from the posed board", "use_board_frame is off")
+            return None
+        views: dict[str, list[tuple[np.ndarray, np.ndarray, list[str]]]] = {}
+        for shot in detections["shots"]:
+            pose_id = shot.get("board_pose")
+            if pose_id is None or not shot["used"] or shot["camera"] not in registered or len(shot["ids"]) < 4:
+                continue
+            R, t = np.array(poses[pose_id]["R"]), np.array(poses[pose_id]["t"])
+            stage_xyz = np.array(shot["object_points"]) @ R.T + t
+            keys = [f"{pose_id}/{i}" for i in shot["ids"]]
+            views.setdefault(shot["camera"], []).append((np.array(shot["image_points"]), stage_xyz, keys))
+        pnp_centres = {}
+        for cam_id, obs in views.items():
+            pixels = np.concatenate([o[0] for o in obs])
+            xyz = np.concatenate([o[1] for o in obs])
+            if len(pixels) < 6 or cam_id not in intrinsics:
+                continue
+            c = intrinsics[cam_id]
+            K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+            ok, rvec, tvec = cv2.solvePnP(xyz, pixels, K, np.array(c["distortion"], np.float64),
+                                          flags=cv2.SOLVEPNP_ITERATIVE)
+            if ok:
+                R_cw, _ = cv2.Rodrigues(rvec)
+                pnp_centres[cam_id] = -R_cw.T @ tvec.ravel()
+        if len(pnp_centres) < 3:
+            ctx.skip_substep("stage frame from the posed board",
+                             f"only {len(pnp_centres)} registered cameras see a board at a known stage pose (3 needed)")
+            return None
+        ids = sorted(pnp_centres)
+        src = np.array([registered[k].projection_center() for k in ids])
+        dst = np.array([pnp_centres[k] for k in ids])
+        s, R, t = umeyama(src, dst)
+        fit_residual = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
+        model.transform(pycolmap.Sim3d(float(s), pycolmap.Rotation3d(R), t))
+
+        # Control points: one per (stage pose, corner id), observed by every camera that saw it.
+        tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
+        xyz_of: dict[str, np.ndarray] = {}
+        for cam_id, obs in views.items():
+            image = registered[cam_id]
+            scale = scales[cam_id]
+            for pixels, xyz, keys in obs:
+                for uv, X, key in zip(pixels, xyz, keys):
+                    image.points2D.append(pycolmap.Point2D(np.asarray((uv + 0.5) * scale, np.float64)))
+                    tracks.setdefault(key, []).append((image.image_id, image.num_points2D() - 1))
+                    xyz_of[key] = X
+        def duplicate(image_id: int, idx: int) -> tuple[int, int]:
+            image = model.images[image_id]
+            image.points2D.append(pycolmap.Point2D(np.asarray(image.points2D[idx].xy, np.float64)))
+            return image_id, image.num_points2D() - 1
+
+        n_obs = sum(len(e) for e in tracks.values())
+        for key, elements in tracks.items():
+            if len(elements) == 1:  # COLMAP's adjustment needs tracks of 2+: a corner one camera saw
+                elements.append(duplicate(*elements[0]))  # counts twice (for that camera only)
+        control = []
+        for key, elements in tracks.items():
+            track = pycolmap.Track()
+            for image_id, idx in elements:
+                track.add_element(image_id, idx)
+            control.append(model.add_point3D(xyz_of[key], track))
+        # COLMAP's adjustment weighs every observation alike; a corner is located ~5x more
+        # precisely than a SIFT keypoint, so each control observation enters `control_weight`
+        # times (as copies: weighted least squares through replication).
+        replicas = []
+        for _ in range(cfg.control_weight - 1):
+            for key, elements in tracks.items():
+                track = pycolmap.Track()
+                for image_id, idx in elements:
+                    track.add_element(*duplicate(image_id, idx))
+                replicas.append(model.add_point3D(xyz_of[key], track))
+        before = self._control_rms(model, control)
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in model.reg_image_ids():
+            config.add_image(image_id)
+        for pid in control + replicas:
+            config.add_constant_point(pid)
+        refine = cfg.refine_intrinsics
+        for cam_id in model.cameras:
+            if not refine:
+                config.set_constant_cam_intrinsics(cam_id)
+        options = pycolmap.BundleAdjustmentOptions()
+        options.refine_focal_length = refine
+        options.refine_extra_params = refine
+        options.refine_principal_point = False
+        options.print_summary = False
+        options.ceres.solver_options.num_threads = 1  # one answer per cache key, as in mapping
+        options.ceres.solver_options.max_num_iterations = 200
+        pycolmap.create_default_bundle_adjuster(options, config, model).solve()
+        after = self._control_rms(model, control)
+        for pid in control + replicas:  # the board is not part of the scene: keep it out of the sparse model
+            model.delete_point3D(pid)
+        ctx.say(f"stage frame from the posed board: {len(views)} cameras, {len(control)} corners "
+                f"({n_obs} observations); PnP fit {np.median(fit_residual) * 1000:.1f} mm median; "
+                f"corner reprojection {before:.3f} px → {after:.3f} px after adjustment")
+        return {"kind": "stage", "metric": True,
+                "description": (f"stage frame of the manifest from {len(views)} cameras' shots of the board at "
+                                f"known stage poses ({len(control)} control corners), metric"),
+                "cameras_seeing_board": len(views), "control_points": len(control),
+                "control_reproj_px_before": before, "control_reproj_px_after": after,
+                "pnp_fit_median": float(np.median(fit_residual)),
+                "scale": float(s), "rotation": R.tolist(), "translation": list(map(float, t))}
+
+    @staticmethod
+    def _control_rms(model, point_ids) -> float:
+        errors = []
+        for pid in point_ids:
+            point = model.points3D[pid]
+            for el in point.track.elements:
+                image = model.images[el.image_id]
+                uv = image.project_point(point.xyz)
+                if uv is not None:
+                    errors.append(np.linalg.norm(np.asarray(uv) - np.asarray(image.points2D[el.point2D_idx].xy)))
+        return float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan")
+
     @staticmethod
     def _normalise_frame(pycolmap, model, registered, capture, ctx) -> dict:
         """Move the model into the stage frame (3+ cameras with manifest extrinsics) or into an
@@ -275,6 +421,7 @@ class Sfm(Stage):
             dst = np.array([-np.array(e.rotation_matrix()).T @ np.array(e.t) for e in given.values()])
             s, R, t = umeyama(src, dst)
             description = f"stage frame of the manifest (fitted to {len(given)} cameras' given extrinsics), metric"
+            kind, metric = "stage", True
         else:
             ids = list(centres)
             axes = np.array([registered[k].cam_from_world().rotation.matrix()[2] for k in ids])
@@ -290,9 +437,10 @@ class Sfm(Stage):
             t = -s * R @ centre
             description = ("upright (+z = mean camera up), centred where the optical axes meet, "
                            "unit = mean camera distance; not metric")
+            kind, metric = "normalised", False
             ctx.say("no stage frame in the manifest: poses are in a normalised frame (" + description + ")")
         model.transform(pycolmap.Sim3d(float(s), pycolmap.Rotation3d(R), t))
-        return {"description": description, "scale": float(s), "rotation": R.tolist(), "translation": list(map(float, t))}
+        return {"kind": kind, "metric": metric, "description": description, "scale": float(s), "rotation": R.tolist(), "translation": list(map(float, t))}
 
     @staticmethod
     def _cameras_json(model, registered, index, scales, intrinsics) -> dict:
@@ -313,7 +461,7 @@ class Sfm(Stage):
         return cameras
 
     @staticmethod
-    def _ground_truth_metrics(ctx, cameras) -> dict:
+    def _ground_truth_metrics(ctx, cameras, frame) -> dict:
         gt_dir = ctx.capture.manifest.ground_truth
         rel = f"{gt_dir}/cameras.json" if gt_dir else None
         if not rel or rel not in ctx.declared_inputs:
@@ -333,9 +481,16 @@ class Sfm(Stage):
         aligned = (s * (Ra @ est_c.T)).T + ta
         norm = diag or float(np.linalg.norm(gt_c.max(axis=0) - gt_c.min(axis=0)))
         centre_err = np.linalg.norm(aligned - gt_c, axis=1) / norm
-        return {"sfm.rot_err_deg_median": float(np.median(rot_err)), "sfm.rot_err_deg_max": float(np.max(rot_err)),
-                "sfm.center_err_rel_median": float(np.median(centre_err)),
-                "sfm.center_err_rel_max": float(np.max(centre_err))}
+        out = {"sfm.rot_err_deg_median": float(np.median(rot_err)), "sfm.rot_err_deg_max": float(np.max(rot_err)),
+               "sfm.center_err_rel_median": float(np.median(centre_err)),
+               "sfm.center_err_rel_max": float(np.max(centre_err))}
+        if frame.get("kind") == "stage":  # the synthetic world frame is the stage frame: no alignment
+            raw = np.linalg.norm(est_c - gt_c, axis=1) / norm
+            raw_rot = [rotation_angle_deg(np.array(cameras[k]["R"]) @ np.array(gt[k]["R"]).T) for k in ids]
+            out.update({"sfm.stage_center_err_rel_median": float(np.median(raw)),
+                        "sfm.stage_rot_err_deg_median": float(np.median(raw_rot)),
+                        "sfm.stage_scale_err": float(abs(1.0 / s - 1.0))})
+        return out
 
 
 def _nerfstudio(cameras: dict) -> dict:

@@ -36,6 +36,15 @@ def test_quaternion_extrinsics_become_a_rotation(tmp_path: Path, manifest: dict)
     assert all(abs(R[i][j] - expected[i][j]) < 1e-12 for i in range(3) for j in range(3))
 
 
+def test_board_stage_poses_load(tmp_path: Path, manifest: dict):
+    manifest["board"]["stage_poses"] = [{"id": "turntable_0", "quaternion": [1, 0, 0, 0], "t": [0, 0, 0.5]}]
+    manifest["calibration"][1]["board_pose"] = "turntable_0"
+    capture = load_manifest(write_capture(tmp_path / "c", manifest))
+    pose = capture.manifest.board.stage_poses[0]
+    assert pose.rotation_matrix() == [[1, 0, 0], [0, 1, 0], [0, 0, 1]] and pose.t == (0, 0, 0.5)
+    assert [c.board_pose for c in capture.manifest.calibration] == [None, "turntable_0", None]
+
+
 def _set(path: str, value):
     def mutate(m: dict, root: Path):
         target = m
@@ -111,6 +120,14 @@ MALFORMED = {
     "group size mismatch": (_set("cameras.2.width", 32), ["cameras[2].intrinsics_group", "share the image size"]),
     "bad board": (_set("board.dictionary", "DICT_9X9_1"), ["board", "unknown ArUco dictionary"]),
     "negative time": (_set("shots.0.time", -1.0), ["shots[0].time", "greater than or equal to 0"]),
+    "unknown board pose": (_set("calibration.0.board_pose", "turntable_9"),
+                           ["calibration[0].board_pose", "unknown board pose 'turntable_9'", "board.stage_poses"]),
+    "board pose not a rotation": (_set("board.stage_poses", [{"id": "p0", "R": [[1, 0, 0], [0, 1, 0], [0, 0, 3]],
+                                                              "t": [0, 0, 0]}]),
+                                  ["board.stage_poses[0]", "not a rotation"]),
+    "duplicate board pose": (_set("board.stage_poses", [{"id": "p0", "quaternion": [1, 0, 0, 0], "t": [0, 0, 0]},
+                                                        {"id": "p0", "quaternion": [1, 0, 0, 0], "t": [0, 0, 1]}]),
+                             ["board.stage_poses[1].id", "duplicate board pose id 'p0'"]),
     "yaml syntax": (_yaml_text("schema_version: 1\ncameras: [\n"), ["capture.yaml", "line", "invalid YAML"]),
     "not a mapping": (_yaml_text("- just\n- a list\n"), ["capture.yaml", "must be a mapping"]),
     "duplicate yaml key": (_duplicate_key, ["duplicate key 'name'"]),

@@ -145,7 +145,13 @@ def test_manifest_of_a_generated_capture(tiny_capture):
     times = [s.time for s in dynamic]
     assert times == sorted(times) and times[0] == 0.0
     assert set(m.split.test_patterns) >= {s.pattern for s in dynamic}
-    assert len(m.calibration) == SIZES["tiny"].board_shots * len(m.cameras)
+    posed = [c for c in m.calibration if c.board_pose is not None]
+    assert len(m.calibration) - len(posed) == SIZES["tiny"].board_shots * len(m.cameras)
+    # Turntable photos: every pose is photographed by 3+ cameras and every camera sees one.
+    poses = {p.id for p in m.board.stage_poses}
+    assert len(poses) == SIZES["tiny"].frame_poses and {c.board_pose for c in posed} == poses
+    assert all(sum(c.board_pose == p for c in posed) >= 3 for p in poses)
+    assert {c.camera for c in posed} == set(capture.cameras)
     assert {mat.id for mat in m.materials} == set(FABRIC_KINDS)
     assert all(c.intrinsics is None and c.extrinsics is None for c in m.cameras), "the pipeline must estimate them"
 

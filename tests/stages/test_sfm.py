@@ -39,11 +39,12 @@ def tiny_sfm(tiny_capture, tmp_path_factory):
 def test_tiny_rig_registers_with_small_pose_error(tiny_sfm):
     metrics = json.loads((tiny_sfm / "report" / "metrics.json").read_text())["metrics"]
     assert metrics["sfm.registered"] == metrics["sfm.images"] == 16
-    # tiny is 480x360 with about 700 SIFT features per view: measured 0.5-0.9° median and
-    # 1.5-3.0° worst camera on seed 0 (PNG and DNG); `small` is the set held to the 0.1° target.
-    assert metrics["sfm.rot_err_deg_median"] < 1.2
-    assert metrics["sfm.rot_err_deg_max"] < 4.0
-    assert metrics["sfm.center_err_rel_median"] < 0.03
+    # tiny is 480x360 with about 700 SIFT features per view; with the turntable board as control
+    # points, measured on seed 0: 0.12° median and 0.23° worst camera, centres 0.29 % of the
+    # diagonal (without the board: 0.82° and 2.9°). `small` is the set held to the 0.1° target.
+    assert metrics["sfm.rot_err_deg_median"] < 0.4
+    assert metrics["sfm.rot_err_deg_max"] < 1.0
+    assert metrics["sfm.center_err_rel_median"] < 0.01
 
 
 def test_outputs_are_consistent_colmap_ours_and_nerfstudio(tiny_sfm):
@@ -64,7 +65,29 @@ def test_outputs_are_consistent_colmap_ours_and_nerfstudio(tiny_sfm):
         image = model.find_image_with_name(f"{cam_id}.png")
         assert np.allclose(image.cam_from_world().rotation.matrix(), c["R"], atol=1e-9)
         assert (folder / frame["file_path"]).is_file()
+
+
+def test_posed_board_puts_the_model_in_the_metric_stage_frame(tiny_sfm, tiny_capture):
+    folder = next((tiny_sfm / "stages" / "sfm").iterdir())
+    record = json.loads((folder / "cameras.json").read_text())
+    assert record["frame"]["kind"] == "stage" and record["frame"]["metric"]
+    # The synthetic world frame is the stage frame: centres match without any alignment. Measured
+    # on seed 0: 4 mm median (the garment's bbox diagonal is ~1.3 m), scale error 1e-4.
+    gt = json.loads((tiny_capture / "ground_truth" / "cameras.json").read_text())
+    errors = [np.linalg.norm(np.subtract(c["center"], gt[k]["center"])) for k, c in record["cameras"].items()]
+    assert np.median(errors) < 0.015
+    metrics = json.loads((tiny_sfm / "report" / "metrics.json").read_text())["metrics"]
+    assert metrics["sfm.stage_scale_err"] < 0.002
+    assert record["frame"]["control_reproj_px_after"] < 0.3
+
+
+def test_without_the_board_frame_the_model_is_normalised(tiny_capture, tmp_path, capsys):
+    run_to_sfm(tiny_capture, tmp_path / "work", capsys, "--set", "sfm.use_board_frame=false")
+    folder = next((tmp_path / "work" / "stages" / "sfm").iterdir())
+    record = json.loads((folder / "cameras.json").read_text())
+    assert record["frame"]["kind"] == "normalised" and not record["frame"]["metric"]
     # The normalised frame: +z is the rig's up, cameras about one unit from the centre.
+    cameras = record["cameras"]
     centres = np.array([c["center"] for c in cameras.values() if c["registered"]])
     assert abs(np.mean(np.linalg.norm(centres, axis=1)) - 1.0) < 1e-6
     ups = np.array([-np.array(c["R"])[1] for c in cameras.values() if c["registered"]])
@@ -75,10 +98,15 @@ def test_raw_capture_gives_the_same_poses(tiny_raw_capture, tiny_sfm, tmp_path, 
     _, metrics, _ = run_to_sfm(tiny_raw_capture, tmp_path / "work", capsys)
     png = json.loads((tiny_sfm / "report" / "metrics.json").read_text())["metrics"]
     assert metrics["sfm.registered"] == png["sfm.registered"]
-    # Demosaicing costs accuracy (measured on seed 0: rotation 0.96° vs 0.63° median, focal error
-    # 0.0071 vs 0.0017): the same poses within half a degree, the same focal length within 1 %.
-    assert metrics["sfm.rot_err_deg_median"] < png["sfm.rot_err_deg_median"] + 0.5
+    # Demosaicing costs accuracy (measured on seed 0: focal error 0.0070 vs 0.0018, rotation error
+    # 0.59° vs 0.12° median, 1.7° vs 0.23° worst). Both models are in the stage frame, so the poses
+    # compare directly: the same centres within 3 cm (measured 1.6 cm median; rig radius 2.45 m).
+    assert metrics["sfm.rot_err_deg_median"] < 1.0
     assert metrics["calibrate.focal_rel_err"] < 0.01
+    raw = json.loads(next((tmp_path / "work" / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
+    ref = json.loads(next((tiny_sfm / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
+    gaps = [np.linalg.norm(np.subtract(raw[k]["center"], ref[k]["center"])) for k in ref if ref[k]["registered"]]
+    assert np.median(gaps) < 0.03
 
 
 def _sub_capture(source: Path, target: Path, cameras: list[str]) -> Path:
