@@ -1,3 +1,15 @@
 # Preset "quality": values over each stage config's defaults (the defaults are the "default" preset).
 # Sections are "run" and the stage names; `pipeline config --preset quality` lists every field.
 run: {}
+# mesh on small: Chamfer 0.30 % / F-score 0.959 in 25 s.
+mesh:
+  depth_scale: 0.35
+  num_depths: 64
+  voxel_rel: 0.003
+nerf:
+  steps: 6000
+  batch_rays: 8192
+  levels: 16
+  log2_table: 18
+  max_resolution: 2048
+  samples: 6

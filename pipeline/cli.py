@@ -11,8 +11,9 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .batch import read_catalogue
 from .config import describe_fields, load_config_file, parse_set_overrides, resolve_config
-from .errors import PipelineError, StageFailed, UsageError
+from .errors import InputError, PipelineError, StageFailed, UsageError
 from .fsutil import atomic_write_json
 from .manifest import load_manifest
 from .registry import Registry, default_registry
@@ -102,8 +103,18 @@ def _names(registry: Registry, values: tuple[str, ...], option: str) -> list[str
 
 
 @cli.command()
-@click.argument("capture_dir", metavar="CAPTURE", type=click.Path(path_type=Path))
+@click.argument("capture_dirs", metavar="CAPTURE [CAPTURE ...]", nargs=-1, type=click.Path(path_type=Path))
 @_work_option
+@click.option("--work-root", "work_root", type=click.Path(path_type=Path), default=None,
+              help="With several captures: each capture's work dir is WORK_ROOT/NAME (default: CAPTURE/.pipeline).")
+@click.option("--catalogue", "catalogue", type=click.Path(path_type=Path), default=None, metavar="FILE",
+              help="A file listing captures (YAML list, or one path a line), run like CAPTURE arguments.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: one stage after another here; ray: each (capture, stage) is a Ray task.")
+@click.option("--ray-address", "ray_address", default=None, metavar="ADDRESS",
+              help="An existing Ray cluster (e.g. ray://head:10001 or head:6379); default: a local instance.")
+@click.option("--ray-cpus", "ray_cpus", type=click.IntRange(min=1), default=None, metavar="N",
+              help="CPUs of the local Ray instance (default: all); ignored with --ray-address.")
 @_config_options
 @click.option("--only", "only", multiple=True, metavar="STAGE,...", help="Run only these stages.")
 @click.option("--from", "from_stage", multiple=True, metavar="STAGE", help="Re-run this stage and all downstream.")
@@ -114,9 +125,23 @@ def _names(registry: Registry, values: tuple[str, ...], option: str) -> list[str
               help="Wait this long for another run holding the work dir (default: fail at once).")
 @_debug_option
 @click.pass_obj
-def run(state: AppState, capture_dir, work_dir, preset, config_file, overrides, only, from_stage, force,
-        dry_run, as_json, wait_s) -> None:
-    """Run every stage that is not up to date."""
+def run(state: AppState, capture_dirs, work_dir, work_root, catalogue, executor, ray_address, ray_cpus, preset,
+        config_file, overrides, only, from_stage, force, dry_run, as_json, wait_s) -> None:
+    """Run every stage that is not up to date, for one capture or many.
+
+    With several captures (or --catalogue, --work-root or --executor ray) each capture keeps its own
+    work dir, lock and cache; one that fails does not stop the others, and a summary table ends the
+    run. Exit 0: all succeeded; 1: a stage (or some capture) failed; 2: usage, or bad input for all."""
+    captures = list(capture_dirs) + (read_catalogue(catalogue) if catalogue else [])
+    if not captures:
+        raise UsageError("run: give at least one CAPTURE or --catalogue FILE")
+    if executor == "local" and (ray_address or ray_cpus):
+        raise UsageError("--ray-address/--ray-cpus need --executor ray")
+    if len(captures) > 1 or catalogue or work_root or executor != "local":
+        _run_batch(state, captures, work_dir, work_root, executor, ray_address, ray_cpus, preset, config_file,
+                   overrides, only, from_stage, force, dry_run, as_json, wait_s)
+        return
+    capture_dir = captures[0]
     console = Console()
     runner, options = _load(state, capture_dir, work_dir, preset, config_file, overrides, explicit=True,
                             console=console)
@@ -156,6 +181,75 @@ def run(state: AppState, capture_dir, work_dir, preset, config_file, overrides, 
         console.line(f"done: {ran} ran, {cached} cached, {skipped} skipped, {len(summary.failed)} failed; "
                      f"report: {html_path}")
     raise_for_failures(summary)
+
+
+def _run_batch(state: AppState, captures: list[Path], work_dir, work_root, executor, ray_address, ray_cpus, preset,
+               config_file, overrides, only, from_stage, force, dry_run, as_json, wait_s) -> None:
+    import time
+
+    from . import batch
+
+    console = Console()
+    registry = state.get_registry()
+    only_names = _names(registry, only, "--only")
+    from_names = _names(registry, from_stage, "--from")
+    force_names = _names(registry, force, "--force")
+    if only_names and from_names:
+        raise UsageError("--only and --from cannot be combined; use --only with --force instead")
+    if config_file is not None and not config_file.is_file():
+        raise UsageError(f"--config {config_file}: file not found")
+
+    def load(capture_dir: Path, work: Path, con: Console):
+        return _load(state, capture_dir, work, preset, config_file, overrides, explicit=True, console=con)
+
+    runs = batch.prepare(captures, work_dir, work_root, load, console)
+    if dry_run:
+        out: dict = {}
+        for r in runs:
+            if r.runner is not None:
+                try:
+                    r.plan = r.runner.plan(only_names, from_names, force_names)
+                except InputError as exc:
+                    r.error, r.input_error = str(exc), True
+            out[r.label] = ({"capture": str(r.capture_dir), "error": r.error} if r.error else
+                            {"capture": str(r.capture_dir), "stages": {
+                                p.name: {"status": p.action, "reason": p.reason, "key": p.key} for p in r.plan}})
+            if not as_json:
+                click.echo(f"plan for {r.label} ({r.capture_dir}, work dir {r.work_dir}):")
+                if r.error:
+                    click.echo(f"  error: {r.error}")
+                for p in r.plan or []:
+                    verb = {"run": "would run", "cached": "cached", "skipped": "skip"}[p.action]
+                    click.echo(f"  {p.name:<12} {verb:<10} {p.reason}")
+        if as_json:
+            click.echo(json.dumps({"dry_run": True, "captures": out}, indent=2))
+        return
+    for r in runs:
+        if r.runner is not None:
+            r.runner.store.root.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(r.runner.store.root / RUN_OPTIONS_FILE, r.options)
+    started = time.perf_counter()
+    if executor == "ray":
+        batch.run_ray(runs, only_names, from_names, force_names, wait_s, console, ray_address, ray_cpus)
+    else:
+        batch.run_local(runs, only_names, from_names, force_names, wait_s, console)
+    wall = time.perf_counter() - started
+    batch.write_reports(runs)
+    done = sum(r.status == "ok" for r in runs)
+    if as_json:
+        click.echo(json.dumps({"executor": executor, "seconds": round(wall, 3),
+                               "captures": {r.label: r.to_json() for r in runs}}, indent=2))
+    else:
+        click.echo(batch.summary_table(runs, batch.stage_names_of(runs)))
+        console.line(f"done: {done} of {len(runs)} captures succeeded in {wall:.1f} s ({executor} executor)")
+    if state.debug:
+        for r in runs:
+            for name, report in (r.summary.stages.items() if r.summary else []):
+                if report.status == "failed" and report.traceback:
+                    click.echo(f"{r.label} {name}:\n{report.traceback}", err=True)
+    failure = batch.exit_status(runs)
+    if failure is not None:
+        raise failure
 
 
 @cli.command()

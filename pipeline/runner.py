@@ -10,17 +10,17 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Callable, TextIO
 
 from .cache import WorkStore, explain_change, key_of, make_key_material
-from .config import ResolvedConfig, config_to_dict
+from .config import ResolvedConfig, RunConfig, config_to_dict
 from .errors import StageFailed, StageInputError, UsageError
 from .executor import StageJob, run_stage_in_child
 from .fsutil import FileHashCache, atomic_write_json
 from .lock import work_dir_lock
 from .manifest import WORK_DIR_NAME, Capture
 from .registry import Registry
-from .stage import StageInputs, UpstreamView
+from .stage import Stage, StageInputs, UpstreamView
 
 SKIPPED_UPSTREAM = "skipped"
 
@@ -79,13 +79,70 @@ class RunSummary:
 class Console:
     """Human-readable progress on stderr (stdout stays clean for --json)."""
 
-    def __init__(self, stream: TextIO | None = None, quiet: bool = False):
+    def __init__(self, stream: TextIO | None = None, quiet: bool = False, prefix: str = ""):
         self.stream = stream or sys.stderr
         self.quiet = quiet
+        self.prefix = prefix
 
     def line(self, text: str) -> None:
         if not self.quiet:
-            print(text, file=self.stream, flush=True)
+            print(f"{self.prefix}{text}", file=self.stream, flush=True)
+
+
+@dataclass
+class StageTask:
+    """One stage of one capture, ready to run and publish: everything `execute_stage` needs, and
+    picklable, so that the local runner and a Ray worker run a stage the same way."""
+
+    work_dir: Path
+    name: str
+    key: str
+    reason: str
+    material: dict
+    inputs: StageInputs
+    stage: Stage
+    capture: Capture
+    config: Any
+    run_config: RunConfig
+    upstream: dict[str, UpstreamView]
+
+
+def execute_stage(task: StageTask) -> tuple[StageReport, dict | None]:
+    """Run one stage in a spawned child (log, timings, peak memory) and publish its folder atomically.
+
+    Returns its report and, when it succeeded, its cache record. The caller must hold the work
+    dir's lock (or, on a cluster, the driver that submitted the task holds it)."""
+    store = WorkStore(task.work_dir)
+    stage, cfg = task.stage, task.config
+    tmp = store.new_temp_dir(task.name, task.key)
+    log_path = store.log_path(task.name, task.key)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a") as log:  # attempts of one key append: a failure's log survives a retry
+        log.write(f"===== {time.strftime('%Y-%m-%d %H:%M:%S')} attempt (pid {os.getpid()}) =====\n")
+    atomic_write_json(tmp / "config.json", {task.name: config_to_dict(cfg), "run": config_to_dict(task.run_config)})
+    job = StageJob(stage=stage, capture=task.capture, config=cfg, run_config=task.run_config, out_dir=tmp,
+                   upstream=task.upstream, log_path=log_path, declared_inputs=frozenset(task.inputs.files),
+                   header=f"stage {task.name} v{stage.version} key {task.key} ({task.reason})")
+    started = time.time()
+    try:
+        outcome = run_stage_in_child(job)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not outcome.ok:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return StageReport("failed", outcome.error, outcome.seconds, task.key, None, str(log_path),
+                           outcome.error, outcome.input_error, outcome.traceback), None
+    record = {
+        "stage": task.name, "version": stage.version, "material": task.material,
+        "manifest_part": task.inputs.manifest, "config": config_to_dict(cfg),
+        "artifacts": outcome.result.artifacts, "metrics": outcome.result.metrics, "notes": outcome.notes,
+        "seconds": round(outcome.seconds, 4), "cpu_seconds": round(outcome.cpu_seconds, 4),
+        "peak_rss_mb": round(outcome.peak_rss_mb, 1), "started_at": started, "finished_at": time.time(),
+        "log": str(log_path),
+    }
+    final = store.publish(tmp, task.name, task.key, record)
+    return StageReport("ran", task.reason, outcome.seconds, task.key, str(final), str(log_path)), record
 
 
 class Runner:
@@ -96,6 +153,8 @@ class Runner:
         self.registry = registry
         self.store = WorkStore(work_dir)
         self.console = console or Console()
+        self.step_label: Callable[[int, int, str], str] | None = None
+        """How progress lines name a step (index, total, stage); a multi-capture run counts across captures."""
 
     # -- planning ----------------------------------------------------------------------------
 
@@ -168,7 +227,7 @@ class Runner:
         total = len(plan)
         for index, item in enumerate(plan, 1):
             stage = self.registry.stages[item.name]
-            prefix = f"[{index}/{total}] {item.name}"
+            prefix = self.step_label(index, total, item.name) if self.step_label else f"[{index}/{total}] {item.name}"
             failed_up = [broken[up] for up in stage.upstream if up in broken]
             if item.action == "run" and failed_up:
                 broken[item.name] = failed_up[0]
@@ -203,6 +262,10 @@ class Runner:
                 broken[item.name] = item.name
                 views[item.name] = UpstreamView(item.name, "failed", report.error or "", None, {}, {})
                 self.console.line(f"{prefix}: FAILED: {report.error} (log: {report.log})")
+        return self.finish(reports)
+
+    def finish(self, reports: dict[str, StageReport]) -> RunSummary:
+        """The run's summary, also written to WORK/last_run.json (which `report` reads)."""
         summary = RunSummary(reports)
         atomic_write_json(self.store.root / "last_run.json", {"finished_at": time.time(), **summary.to_json()})
         return summary
@@ -211,38 +274,18 @@ class Runner:
         return UpstreamView(name, status, "", self.store.stage_dir(name, key), record.get("artifacts", {}),
                             record.get("metrics", {}))
 
+    def view(self, name: str, status: str, key: str, record: dict) -> UpstreamView:
+        """How downstream stages see a finished stage."""
+        return self._view(name, status, key, record)
+
+    def stage_task(self, item: StagePlan, upstream: dict[str, UpstreamView]) -> StageTask:
+        return StageTask(work_dir=self.store.root, name=item.name, key=item.key, reason=item.reason,
+                         material=item.material, inputs=item.inputs, stage=self.registry.stages[item.name],
+                         capture=self.capture, config=self.config[item.name], run_config=self.config.run,
+                         upstream=upstream)
+
     def _run_one(self, item: StagePlan, upstream: dict[str, UpstreamView]) -> tuple[StageReport, dict | None]:
-        stage = self.registry.stages[item.name]
-        cfg = self.config[item.name]
-        tmp = self.store.new_temp_dir(item.name, item.key)
-        log_path = self.store.log_path(item.name, item.key)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        with open(log_path, "a") as log:  # attempts of one key append: a failure's log survives a retry
-            log.write(f"===== {time.strftime('%Y-%m-%d %H:%M:%S')} attempt (pid {os.getpid()}) =====\n")
-        atomic_write_json(tmp / "config.json", {item.name: config_to_dict(cfg), "run": config_to_dict(self.config.run)})
-        job = StageJob(stage=stage, capture=self.capture, config=cfg, run_config=self.config.run, out_dir=tmp,
-                       upstream=upstream, log_path=log_path, declared_inputs=frozenset(item.inputs.files),
-                       header=f"stage {item.name} v{stage.version} key {item.key} ({item.reason})")
-        started = time.time()
-        try:
-            outcome = run_stage_in_child(job)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        if not outcome.ok:
-            shutil.rmtree(tmp, ignore_errors=True)
-            return StageReport("failed", outcome.error, outcome.seconds, item.key, None, str(log_path),
-                               outcome.error, outcome.input_error, outcome.traceback), None
-        record = {
-            "stage": item.name, "version": stage.version, "material": item.material,
-            "manifest_part": item.inputs.manifest, "config": config_to_dict(cfg),
-            "artifacts": outcome.result.artifacts, "metrics": outcome.result.metrics, "notes": outcome.notes,
-            "seconds": round(outcome.seconds, 4), "cpu_seconds": round(outcome.cpu_seconds, 4),
-            "peak_rss_mb": round(outcome.peak_rss_mb, 1), "started_at": started, "finished_at": time.time(),
-            "log": str(log_path),
-        }
-        final = self.store.publish(tmp, item.name, item.key, record)
-        return StageReport("ran", item.reason, outcome.seconds, item.key, str(final), str(log_path)), record
+        return execute_stage(self.stage_task(item, upstream))
 
 
 def raise_for_failures(summary: RunSummary) -> None:

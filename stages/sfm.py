@@ -26,6 +26,7 @@ from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from .geometry import closest_point_to_lines, rotation_angle_deg, umeyama
+from .ground_truth import ground_truth_files
 from .imaging import luminance, to_display_u8
 
 
@@ -105,12 +106,7 @@ class Sfm(Stage):
 
     def inputs(self, capture, config) -> StageInputs:
         m = capture.manifest
-        files = []
-        if m.ground_truth:
-            for name in ("cameras.json", "scene.json"):
-                rel = f"{m.ground_truth}/{name}"
-                if capture.path(rel).is_file():
-                    files.append(rel)
+        files = ground_truth_files(capture, ("cameras.json", "scene.json"))
         part = [{"id": c.id, "width": c.width, "height": c.height, "intrinsics": c.model_dump(mode="json")["intrinsics"],
                  "extrinsics": c.model_dump(mode="json")["extrinsics"]} for c in m.cameras]
         return StageInputs(files=tuple(files), manifest=part)

@@ -28,12 +28,12 @@ def run_to_sfm(capture: Path, work: Path, capsys, *args: str, expect: int = 0) -
 
 
 @pytest.fixture(scope="module")
-def tiny_sfm(tiny_capture, tmp_path_factory):
-    work = tmp_path_factory.mktemp("sfm") / "work"
-    code = main(["run", str(tiny_capture), "--work", str(work), "--json", "--only", SFM_STAGES],
+def tiny_sfm(tiny_capture, tiny_work):
+    """The shared tiny work dir after sfm (cached when the chain fixture ran first)."""
+    code = main(["run", str(tiny_capture), "--work", str(tiny_work), "--json", "--only", SFM_STAGES],
                 registry=default_registry())
     assert code == 0
-    return work
+    return tiny_work
 
 
 def test_tiny_rig_registers_with_small_pose_error(tiny_sfm):

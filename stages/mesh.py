@@ -1,0 +1,363 @@
+"""Stage mesh: dense geometry by multi-view stereo on the CPU (torch, CUDA when present),
+TSDF fusion (open3d) and clean-up (pymeshlab).
+
+Per registered camera: the shots of the best-lit lighting pattern(s) shared by every camera
+are undistorted (OpenCV) and resized to `depth_scale`; a visual hull carved from the masks
+bounds each pixel's depth search; a sweep of `num_depths` hypotheses behind the hull's front
+surface is scored by ZNCC against `num_sources` neighbouring views; depths that neighbouring
+depth maps confirm are fused into a TSDF whose zero surface is meshed. Only observed voxels are
+meshed, so the thin two-sided cloth stays an open sheet (no Poisson closing into a blob).
+
+Outputs: `mesh.ply` (cleaned, decimated to `target_faces`, in the sfm frame: metric when sfm
+used the manifest's stage frame), `mesh_preview.ply` (`preview_faces`), `depth/CAM.npy`
+(float32 camera-z depth in sfm units at every pixel of the original, distorted image; 0 =
+invalid) and `mesh.json` (frame, units, sizes). With ground truth: `mesh.chamfer_rel`,
+`mesh.fscore` (at 1 % of the ground-truth bounding-box diagonal), precision and recall, after a
+Sim3 that maps the sfm camera centres onto the true ones.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from pipeline.config import option, runtime_option
+from pipeline.errors import StageFailed, StageInputError
+from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+
+from .geometry import closest_point_to_lines, umeyama
+from .ground_truth import ground_truth_files
+from .imaging import luminance
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    depth_scale: float = option(0.35)
+    """Depth-map resolution as a fraction of the image size (the images are resized to it).
+    Finer is not always better: on `small` (64 depths, voxel_rel 0.003) 0.35 gave chamfer_rel
+    0.0030 and F-score 0.959, 0.5 gave 0.0038 and 0.936 (the fixed ZNCC window then covers
+    less of the plain fabric and the sequinned hem, and recall drops)."""
+    num_depths: int = option(32)
+    """Depth hypotheses per pixel, spread evenly over the search range behind the hull."""
+    depth_range_rel: float = option(0.12)
+    """Depth searched behind the visual hull's front surface, as a fraction of the hull's
+    bounding-box diagonal (deep enough for fold valleys)."""
+    num_sources: int = option(4)
+    """Neighbouring views matched against each reference view."""
+    top_k: int = option(2)
+    """Matching cost of a hypothesis: mean over its best `top_k` sources (occlusion-robust)."""
+    window: int = option(7)
+    """Side of the ZNCC window in depth-map pixels (odd)."""
+    match_median: bool = option(True)
+    """Match on the per-pixel median over every lighting pattern shot by all cameras: it
+    suppresses glints, which move between views (the sequinned hem fails to match without it)."""
+    patterns: int = option(0)
+    """Also match on this many single lighting patterns (the best-lit ones shared by every
+    camera) as extra channels: diffuse shading is the same from every view."""
+    max_cost: float = option(0.6)
+    """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
+    min_consistent: int = option(2)
+    """Keep a depth only where at least this many neighbouring depth maps agree with it."""
+    consistency_px: float = option(1.0)
+    """Largest reprojection error (depth-map pixels) of an agreeing neighbour."""
+    consistency_depth_rel: float = option(0.005)
+    """Largest relative depth difference of an agreeing neighbour."""
+    hull_resolution: int = option(160)
+    """Voxels along the longest side of the visual hull's grid."""
+    mask_dilate_px: int = option(3)
+    """Grow the masks by this many image pixels before carving (absorbs pose and mask error)."""
+    voxel_rel: float = option(0.005)
+    """TSDF voxel edge as a fraction of the visual hull's bounding-box diagonal."""
+    trunc_voxels: float = option(4.0)
+    """TSDF truncation distance in voxels."""
+    min_component_rel: float = option(0.05)
+    """Drop mesh components whose diagonal is under this fraction of the whole mesh's."""
+    max_hole_edges: int = option(30)
+    """Close holes bounded by up to this many edges (the neckline and hem are far longer)."""
+    target_faces: int = option(200_000)
+    """Faces of `mesh.ply` after quadric decimation (0 keeps all)."""
+    preview_faces: int = option(20_000)
+    """Faces of the decimated preview mesh."""
+    eval_points: int = option(100_000)
+    """Points sampled on each mesh for the ground-truth Chamfer distance and F-score."""
+    eval_seed: int = option(0)
+    """Seed of that sampling."""
+    device: Literal["auto", "cpu", "cuda"] = runtime_option("auto")
+    """Torch device for stereo: auto uses CUDA when present. Kept out of the cache key: a GPU
+    may change results in the last bits of float precision (not measured: no GPU here)."""
+
+
+class Mesh(Stage):
+    name = "mesh"
+    version = "1"
+    upstream = ("ingest", "sfm")
+    config_class = MeshConfig
+
+    def inputs(self, capture, config) -> StageInputs:
+        m = capture.manifest
+        files = ground_truth_files(capture, ("cameras.json", "scene.json", "mesh.ply"))
+        return StageInputs(files=tuple(files), manifest={"ground_truth": m.ground_truth})
+
+    def run(self, ctx: StageContext) -> StageResult:
+        import open3d as o3d
+        import torch
+
+        from . import mvs
+
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+        cfg: MeshConfig = ctx.config
+        self._check_config(cfg)
+        torch.set_num_threads(max(1, ctx.threads))
+        device = mvs.default_device(cfg.device)
+        ingest, sfm = ctx.upstream["ingest"], ctx.upstream["sfm"]
+        index = json.loads(ingest.artifact("index").read_text())
+        cams_doc = json.loads(sfm.artifact("cameras").read_text())
+        cameras = cams_doc["cameras"]
+        ids = [k for k, c in cameras.items() if c.get("registered") and k in index["cameras"]]
+        if len(ids) < 2:
+            raise StageInputError(f"mesh needs at least 2 registered cameras with shots; sfm registered "
+                                  f"{len(ids)} ({', '.join(ids) or 'none'}); add overlapping views or give poses")
+        t_start = time.perf_counter()
+        patterns = self._patterns(index, ids)
+        channels = (["median"] if cfg.match_median else []) + patterns[:cfg.patterns]
+        ctx.say(f"{len(ids)} views, matching on {', '.join(channels)}, device {device.type}")
+        views, colours, originals = [], [], []
+        for cam_id in ctx.progress(ids, desc="undistorting"):
+            v, colour, orig = self._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, cfg)
+            views.append(v)
+            colours.append(colour)
+            originals.append(orig)
+
+        hull = self._hull(ctx, sfm, views, cfg, device)
+        lo, hi = hull.occupied_bounds()
+        diag = float(np.linalg.norm(hi - lo))
+        centre = 0.5 * (lo + hi)
+        search = cfg.depth_range_rel * diag
+        ctx.say(f"visual hull: {int(hull.occupancy.sum())} voxels of {hull.voxel:.4g}, diagonal {diag:.4g}")
+
+        neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
+        raw, t0 = [], time.perf_counter()
+        for i in ctx.progress(range(len(views)), total=len(views), desc="plane sweep"):
+            near, far = mvs.hull_depth_bounds(views[i], hull, device=device)
+            ok = near > 0
+            near = np.where(ok, np.maximum(near - 2 * hull.voxel, 1e-6), 0).astype(np.float32)
+            far = np.where(ok, np.minimum(far, near + search), 0).astype(np.float32)
+            far = np.where(ok & (far <= near), near + search, far)
+            depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.num_depths,
+                                          window=cfg.window, top_k=cfg.top_k, device=device)
+            depth[cost > cfg.max_cost] = 0
+            raw.append(depth)
+        t_sweep = time.perf_counter() - t0
+        filtered = mvs.consistency_filter(views, raw, neighbours, max_px=cfg.consistency_px,
+                                          max_depth_rel=cfg.consistency_depth_rel, min_views=cfg.min_consistent,
+                                          device=device)
+        masked = sum(int(v.mask.sum()) for v in views)
+        kept = sum(int((d > 0).sum()) for d in filtered)
+        raw_n = sum(int((d > 0).sum()) for d in raw)
+        ctx.say(f"depth: {raw_n / max(masked, 1):.1%} of garment pixels matched, {kept / max(masked, 1):.1%} "
+                f"kept by the consistency filter ({t_sweep:.1f} s sweep)")
+        if kept == 0:
+            raise StageInputError("mesh: no depth survived matching and the consistency filter; the views "
+                                  "share too little texture or the poses are wrong (check sfm's reprojection error)")
+
+        voxel = cfg.voxel_rel * diag
+        t0 = time.perf_counter()
+        V, Fc, C = mvs.fuse_tsdf(views, filtered, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
+        n_fused = len(Fc)
+        V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
+                                  max_hole_edges=cfg.max_hole_edges, target_faces=cfg.target_faces)
+        if len(Fc) == 0:
+            raise StageInputError("mesh: the fused surface is empty; too few consistent depths")
+        Vp, Fp, Cp = mvs.decimate(V, Fc, cfg.preview_faces, C)
+        ctx.say(f"TSDF voxel {voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
+                f"({time.perf_counter() - t0:.1f} s)")
+        _write_ply(ctx.out_dir / "mesh.ply", V, Fc, C)
+        _write_ply(ctx.out_dir / "mesh_preview.ply", Vp, Fp, Cp)
+
+        depth_dir = ctx.out_dir / "depth"
+        depth_dir.mkdir()
+        for cam_id, v, d, orig in zip(ids, views, filtered, originals):
+            np.save(depth_dir / f"{cam_id}.npy", _to_original_grid(d, v, orig))
+        frame = cams_doc.get("frame", {})
+        metric = bool(frame.get("metric", False))
+        info = {"frame": frame.get("description", "sfm frame"), "metric": metric,
+                "units": "metres" if metric else "sfm units (not metric: see sfm cameras.json frame)",
+                "cameras": ids, "matching_channels": channels, "depth": "camera z in sfm units on the original image grid; 0 = invalid",
+                "hull": {"lo": lo.tolist(), "hi": hi.tolist(), "voxel": hull.voxel},
+                "tsdf_voxel": voxel, "faces": len(Fc), "preview_faces": len(Fp), "fused_faces": n_fused}
+        (ctx.out_dir / "mesh.json").write_text(json.dumps(info, indent=1))
+        metrics: dict[str, float | int | None] = {
+            "mesh.faces": len(Fc), "mesh.vertices": len(V),
+            "mesh.depth_coverage": kept / max(masked, 1),
+        }
+        metrics.update(self._ground_truth_metrics(ctx, cfg, ids, cameras, V, Fc))
+        ctx.say(f"done in {time.perf_counter() - t_start:.1f} s")
+        return StageResult(artifacts={"mesh": "mesh.ply", "preview": "mesh_preview.ply", "depth": "depth",
+                                      "info": "mesh.json"}, metrics=metrics)
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    @staticmethod
+    def _check_config(cfg: MeshConfig) -> None:
+        problems = []
+        if not 0.05 <= cfg.depth_scale <= 1.0:
+            problems.append(f"depth_scale={cfg.depth_scale} (0.05..1)")
+        if cfg.num_depths < 3:
+            problems.append(f"num_depths={cfg.num_depths} (at least 3)")
+        if cfg.window < 3 or cfg.window % 2 == 0:
+            problems.append(f"window={cfg.window} (an odd number, at least 3)")
+        if cfg.num_sources < 1 or cfg.top_k < 1:
+            problems.append("num_sources and top_k must be at least 1")
+        if cfg.voxel_rel <= 0 or cfg.depth_range_rel <= 0:
+            problems.append("voxel_rel and depth_range_rel must be positive")
+        if cfg.patterns < 0 or (cfg.patterns == 0 and not cfg.match_median):
+            problems.append("match on something: match_median true or patterns at least 1")
+        if problems:
+            raise StageInputError("mesh config: " + "; ".join(problems) + "; fix them with --set mesh.FIELD=VALUE")
+
+    @staticmethod
+    def _patterns(index: dict, ids: list[str]) -> list[str]:
+        """The lighting patterns shot by every camera, brightest mean garment level first."""
+        levels: dict[str, list[float]] = {}
+        for cam_id in ids:
+            for s in index["cameras"][cam_id]["shots"]:
+                levels.setdefault(s["pattern"], []).append(s.get("garment_level", 0.0))
+        shared = [p for p, v in levels.items() if len(v) >= len(ids)]
+        if not shared:
+            raise StageInputError("mesh: no lighting pattern was shot by every registered camera; "
+                                  "the views cannot be matched photometrically (shoot one shared pattern)")
+        shared.sort(key=lambda p: -float(np.mean(levels[p])))
+        return shared
+
+    @staticmethod
+    def _load_view(ingest, entry: dict, cam: dict, patterns: list[str], cfg: MeshConfig):
+        """Undistorted, resized matching channels (square root of luminance), mask and colour."""
+        from .mvs import View, scaled_intrinsics
+
+        shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
+        by_pattern = {}
+        for s in entry["shots"]:
+            by_pattern.setdefault(s["pattern"], s["index"])
+        W, H = int(entry["width"]), int(entry["height"])
+        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+        dist = np.array((list(cam.get("distortion", [])) + [0.0] * 5)[:5], np.float64)
+        mx, my = cv2.initUndistortRectifyMap(K, dist, None, K, (W, H), cv2.CV_32FC1)
+        w, h = max(8, round(W * cfg.depth_scale)), max(8, round(H * cfg.depth_scale))
+        Kw = scaled_intrinsics(K, w / W, h / H)
+
+        def prep(img, interp):
+            und = cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            return cv2.resize(und, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else und
+
+        def gray(img):
+            return np.sqrt(np.clip(prep(img.astype(np.float32), cv2.INTER_LINEAR), 0, None))
+
+        lum = [luminance(shots[by_pattern[p]].astype(np.float32) / 65535.0) for p in patterns]
+        channels = [gray(np.median(np.stack(lum), axis=0))] if cfg.match_median else []
+        channels += [gray(x) for x in lum[:cfg.patterns]]
+        colour = np.sqrt(np.clip(prep(shots[by_pattern[patterns[0]]].astype(np.float32) / 65535.0,
+                                      cv2.INTER_LINEAR), 0, 1))
+        mask = cv2.imread(str(ingest.dir / entry["mask"]), cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise StageInputError(f"mesh: cannot read ingest mask {entry['mask']}; re-run ingest (--force ingest)")
+        if cfg.mask_dilate_px > 0:
+            k = 2 * cfg.mask_dilate_px + 1
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        mask_w = prep((mask > 127).astype(np.float32), cv2.INTER_NEAREST) > 0.5
+        R = np.array(cam["R"], np.float64)
+        t = np.array(cam["t"], np.float64)
+        view = View(K=Kw, R=R, t=t, width=w, height=h, image=np.stack(channels, axis=2), mask=mask_w)
+        return view, colour, {"K": K, "dist": dist, "width": W, "height": H}
+
+    @staticmethod
+    def _hull(ctx, sfm, views, cfg, device):
+        """Carve a coarse grid over the sparse points' box (grown by half its size on every side),
+        then a fine grid over the coarse hull's box."""
+        from . import mvs
+
+        lo = hi = None
+        try:
+            import pycolmap
+
+            rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
+            pts = np.array([p.xyz for p in rec.points3D.values()], np.float64)
+            if len(pts) >= 20:
+                p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+                ext = (p_hi - p_lo).max()
+                lo, hi = p_lo - 0.5 * ext, p_hi + 0.5 * ext
+        except (StageFailed, OSError, ValueError, RuntimeError) as exc:  # only loses the starting box
+            ctx.say(f"sparse model unusable for the hull's box ({exc}); starting from the cameras")
+        if lo is None:
+            centres = np.array([v.center for v in views])
+            centre = closest_point_to_lines(centres, np.array([v.axis for v in views]))
+            half = 0.6 * float(np.mean(np.linalg.norm(centres - centre, axis=1)))
+            lo, hi = centre - half, centre + half
+        coarse = mvs.visual_hull(views, lo, hi, 64, device=device)
+        if not coarse.occupancy.any():
+            raise StageInputError("mesh: the masks' visual hull is empty; the masks and sfm poses disagree "
+                                  "(check ingest masks and sfm reprojection error)")
+        c_lo, c_hi = coarse.occupied_bounds()
+        pad = 2 * coarse.voxel
+        return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device)
+
+    @staticmethod
+    def _ground_truth_metrics(ctx, cfg, ids, cameras, V, Fc) -> dict:
+        from . import mvs
+
+        gt_dir = ctx.capture.manifest.ground_truth
+        rels = {n: f"{gt_dir}/{n}" for n in ("cameras.json", "scene.json", "mesh.ply")} if gt_dir else {}
+        if not rels or any(r not in ctx.declared_inputs for r in rels.values()):
+            ctx.skip_substep("mesh accuracy", "the capture has no ground-truth cameras, scene and mesh")
+            return {}
+        import open3d as o3d
+
+        gt_cams = json.loads(ctx.input_path(rels["cameras.json"]).read_text())
+        diag = float(json.loads(ctx.input_path(rels["scene.json"]).read_text())["bbox_diagonal"])
+        common = [k for k in ids if k in gt_cams]
+        if len(common) < 3:
+            ctx.skip_substep("mesh accuracy", f"only {len(common)} registered cameras have ground truth (3 needed)")
+            return {}
+        s, R, t = umeyama(np.array([cameras[k]["center"] for k in common]),
+                          np.array([gt_cams[k]["center"] for k in common]))
+        gt_mesh = o3d.io.read_triangle_mesh(str(ctx.input_path(rels["mesh.ply"])))
+        gv, gf = np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.triangles)
+        pred = mvs.sample_surface((s * (R @ V.T)).T + t, Fc, cfg.eval_points, seed=cfg.eval_seed)
+        gt = mvs.sample_surface(gv, gf, cfg.eval_points, seed=cfg.eval_seed + 1)
+        d = mvs.surface_distances(pred, gt, 0.01 * diag, workers=max(1, ctx.threads))
+        ctx.say(f"vs ground truth: chamfer {d['chamfer'] / diag:.4f} of the diagonal, F-score {d['fscore']:.3f} "
+                f"(precision {d['precision']:.3f}, recall {d['recall']:.3f})")
+        return {"mesh.chamfer_rel": d["chamfer"] / diag, "mesh.fscore": d["fscore"],
+                "mesh.precision": d["precision"], "mesh.recall": d["recall"],
+                "mesh.accuracy_rel": d["accuracy"] / diag, "mesh.completeness_rel": d["completeness"] / diag}
+
+
+def _to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:
+    """Resample an undistorted, resized depth map onto the original (distorted) pixel grid
+    (nearest neighbour, so invalid pixels never blend into valid ones)."""
+    W, H = orig["width"], orig["height"]
+    us, vs = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    pts = np.stack([us.ravel(), vs.ravel()], axis=1).reshape(-1, 1, 2)
+    norm = cv2.undistortPoints(pts, orig["K"], orig["dist"]).reshape(-1, 2)
+    u = np.round(norm[:, 0] * view.K[0, 0] + view.K[0, 2]).astype(np.int64)
+    v = np.round(norm[:, 1] * view.K[1, 1] + view.K[1, 2]).astype(np.int64)
+    ok = (u >= 0) & (u < view.width) & (v >= 0) & (v < view.height)
+    out = np.zeros(H * W, np.float32)
+    out[ok] = depth[v[ok], u[ok]]
+    return out.reshape(H, W)
+
+
+def _write_ply(path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None) -> None:
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    if colours is not None and len(colours) == len(vertices):
+        mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours, np.float64), 0, 1))
+    mesh.compute_vertex_normals()
+    o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False)

@@ -1,0 +1,503 @@
+"""Stage normals: per-view normal maps from photometric stereo (PS) on the one-light-at-a-time
+(OLAT) shots and from the mesh, fused with a confidence.
+
+Per registered camera the mesh (from the mesh stage, in the sfm frame) is ray cast through every
+pixel centre (through the lens distortion): that gives each garment pixel its 3D point (light
+directions and the 1/r² fall-off of point lights), a smooth mesh normal, and the cast shadow of
+every light (a shadow ray per light). Two estimators run on the OLAT observations
+(`stages.photometric`): classic least squares (Woodham; every light) as the baseline, and a robust
+one that drops shadowed, dark and saturated observations and lights near the mirror direction,
+then reweights by residual (Tukey) against highlights, glints and sheen. The fused normal is the
+confidence-weighted mean of the robust PS normal and the mesh normal.
+
+Photometric stereo needs the lights in the cameras' frame, so it runs only when sfm put the poses
+in the manifest's stage frame (`frame.kind == "stage"`); otherwise, and for captures with a single
+lighting condition or a camera with fewer than 3 OLAT lights, it is skipped with the reason and
+the mesh normals are the output.
+
+Outputs, per camera (float16, H x W): `normals/CAM_world.npy` (unit normals in the sfm frame, facing
+the camera; 0 outside the garment), `normals/CAM_camera.npy` (the same in OpenCV camera axes),
+`normals/CAM_confidence.npy` ([0, 1]), `normals/CAM_albedo.npy` (relative RGB albedo from PS, in
+image units: exposure and the 1/π of the BRDF are not removed; 0 where PS did not run),
+`normals/CAM_mesh.npy` (mesh normals, world); `normals/index.json` lists them.
+
+Metrics with ground truth (normals rotated into the ground-truth frame by the Sim3 that maps the
+sfm camera centres onto the true ones), over the garment mask: `normals.{mae_deg, median_deg,
+pct_below_11_25, pct_below_22_5, pct_below_30}` for the fused map, the same under
+`normals.EST.` and `normals.EST.MATERIAL.` for EST in ls, robust, mesh, fused (robust and ls
+fall back to the mesh normal where robust PS abstains), `normals.ps_pixels.{ls,robust}[.MATERIAL]`
+on only the pixels where robust PS made its own estimate (`normals.ps_pixels[.MATERIAL].fraction`
+of them), `normals.coverage`, and the seconds spent in each estimator.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.config import option
+from pipeline.errors import StageInputError
+from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+
+from . import photometric as ps
+from .cameras import posed_cameras
+from .geometry import umeyama
+from .ground_truth import ground_truth_files
+
+ESTIMATORS = ("ls", "robust", "mesh", "fused")
+THRESHOLDS = (11.25, 22.5, 30.0)
+
+
+@dataclass(frozen=True)
+class NormalsConfig:
+    mesh_normal_smoothing: int = option(10)
+    """Rounds of neighbour averaging of the mesh's vertex normals (the TSDF mesh is bumpy at the
+    voxel scale). Measured on tiny's reconstructed mesh, mesh-normal error 13.8° with 0 rounds,
+    9.0° with 5, 8.5° with 10, 8.6° with 20."""
+    saturation: float = option(0.995)
+    """Linear value from which an observation counts as clipped (robust PS drops it)."""
+    dark_level: float = option(0.002)
+    """Robust PS drops observations darker than this linear value in every channel (noise)."""
+    dark_frac: float = option(0.05)
+    """Robust PS drops observations darker than this fraction of the pixel's brightest
+    irradiance-normalised one (attached shadow, grazing light)."""
+    min_cos: float = option(0.05)
+    """Robust PS: observations whose light lies less than asin(min_cos) above the horizon of the
+    current normal estimate get no weight."""
+    specular_angle_deg: float = option(20.0)
+    """Robust PS drops lights within this angle of the mirror direction of the view about the mesh
+    normal (where highlights and glints are), unless fewer than `min_lights` would remain; 0
+    turns it off."""
+    min_lights: int = option(4)
+    """Robust PS needs this many usable observations at a pixel, else the pixel gets the mesh
+    normal and PS confidence 0. 4, not 3: a 3-light fit has no redundancy to reject a glint with
+    (small, GT geometry, 3 views: sequins 14.4° → 7.0° fused, others unchanged)."""
+    shadow_rays: bool = option(True)
+    """Robust PS drops observations the mesh shadows (one shadow ray per pixel and light)."""
+    shadow_offset: float = option(0.003)
+    """Shadow rays start this fraction of the mesh's bounding-box diagonal off the surface (a
+    reconstructed mesh is not exact; too small an offset shadows a surface by its own bumps)."""
+    iterations: int = option(6)
+    """Robust PS: reweighting rounds."""
+    tukey_c: float = option(3.0)
+    """Robust PS: residuals beyond this many robust scales get no weight."""
+    noise_floor: float = option(0.01)
+    """Smallest residual scale assumed, as a fraction of the albedo (keeps 3-light fits and the
+    confidence honest)."""
+    ref_std_deg: float = option(3.0)
+    """Confidence = 1 / (1 + (predicted angular std / ref_std_deg)²)."""
+    mesh_weight: float = option(0.2)
+    """Weight of the mesh normal in the fusion relative to a fully confident PS normal."""
+    deviation_deg: float = option(15.0)
+    """Fusion: a PS normal θ away from the mesh normal keeps 1 / (1 + (θ / deviation_deg)²) of its
+    confidence (sheen and glints bias PS far more than weave or folds tilt the surface); 0 off."""
+    grazing_cos: float = option(0.2)
+    """Mesh-normal confidence ramps from 0 to 1 as the view's cosine to the normal rises to this."""
+    chunk_pixels: int = option(40000, affects_output=False)
+    """Pixels processed at once (memory: about chunk · lights · 200 bytes)."""
+
+
+def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:
+    """(array index, light id, RGB weight) of the shots whose pattern has exactly one light on."""
+    out = []
+    for shot in shots:
+        pattern = capture.patterns.get(shot["pattern"])
+        if pattern is None:
+            continue
+        on = {lid: np.broadcast_to(np.asarray(w, float), 3) for lid, w in pattern.weights.items()
+              if np.max(np.asarray(w, float)) > 0}
+        if len(on) == 1:
+            (lid, weight), = on.items()
+            out.append((shot["index"], lid, weight.copy()))
+    # One shot per light (the first); duplicates would only weight a light twice.
+    seen, unique = set(), []
+    for item in out:
+        if item[1] not in seen:
+            seen.add(item[1])
+            unique.append(item)
+    return unique
+
+
+def pixel_rays(cam: dict, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centre and unit world directions (H*W, 3) of the rays through every pixel centre
+    (OpenCV: pixel (i, j) at x = j, y = i), through the lens distortion."""
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+    dist = np.array((list(cam.get("distortion") or []) + [0.0] * 5)[:max(5, len(cam.get("distortion") or []))], float)
+    jj, ii = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pts = np.stack([jj.ravel(), ii.ravel()], axis=1)[:, None, :]
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+    und = cv2.undistortPoints(pts, K, dist, None, None, None, criteria)[:, 0, :]
+    d = np.concatenate([und, np.ones((len(und), 1))], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    R = np.asarray(cam["R"], float)
+    t = np.asarray(cam["t"], float)
+    return -R.T @ t, d @ R
+
+
+class MeshCaster:
+    """Ray casting against a triangle mesh (open3d Embree): hits, smooth normals, shadows."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, smoothing: int = 0):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.vertices = np.asarray(vertices, float)
+        self.faces = np.asarray(faces, np.int64)
+        self.vertex_normals = ps.smooth_vertex_normals(ps.vertex_normals(self.vertices, self.faces), self.faces,
+                                                       smoothing)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
+        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        self.diagonal = float(np.linalg.norm(hi - lo))
+
+    @classmethod
+    def from_ply(cls, path, smoothing: int = 0) -> MeshCaster:
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        if len(faces) == 0:
+            raise StageInputError(f"{path}: the mesh has no triangles; re-run the mesh stage (--force mesh)")
+        return cls(vertices, faces, smoothing)
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray):
+        """Per ray: hit mask, 3D point and smooth normal turned towards the ray's origin."""
+        o3d = self._o3d
+        rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=1).astype(np.float32)
+        out = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t = out["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(t)
+        prim = out["primitive_ids"].numpy()[hit].astype(np.int64)
+        uv = out["primitive_uvs"].numpy()[hit].astype(np.float64)
+        points = origin[None, :] + t[hit, None] * dirs[hit]
+        normal = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv)
+        geom = ps.normalize(out["primitive_normals"].numpy()[hit].astype(np.float64))
+        facing = np.where(np.sum(geom * dirs[hit], axis=1) > 0, -1.0, 1.0)  # two-sided cloth
+        geom *= facing[:, None]
+        normal *= facing[:, None]
+        normal = np.where(np.sum(normal * geom, axis=1, keepdims=True) > 0, normal, geom)
+        return hit, points, normal, geom
+
+    def visible(self, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
+                offset: float) -> np.ndarray:
+        """(N, K): no part of the mesh lies between each point (lifted by `offset` along its
+        normal) and each light (distance `dist`, inf for distant lights)."""
+        o3d = self._o3d
+        n, k = dirs.shape[:2]
+        start = np.repeat(points + offset * normals, k, axis=0)
+        reach = np.where(np.isfinite(dist), np.maximum(dist - offset, 0.0), 10.0 * self.diagonal + 1e3).reshape(-1)
+        rays = np.concatenate([start, dirs.reshape(-1, 3) * reach[:, None]], axis=1).astype(np.float32)
+        blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(bool)
+        return ~blocked.reshape(n, k)
+
+
+def manifest_lights(capture, olat: list[tuple[int, str, np.ndarray]]) -> ps.LightSet:
+    """The OLAT lights (stage frame) with intensity × the pattern's RGB weight."""
+    positions, directions, intensities = [], [], []
+    for _, lid, weight in olat:
+        light = capture.lights[lid]
+        positions.append(None if light.position is None else list(light.position))
+        directions.append(None if light.direction is None else list(light.direction))
+        intensities.append(np.asarray(light.intensity, float) * weight)
+    return ps.LightSet.from_lists(positions, directions, intensities)
+
+
+def error_stats(err: np.ndarray) -> dict[str, float]:
+    if err.size == 0:
+        return {}
+    out = {"mae_deg": float(err.mean()), "median_deg": float(np.median(err))}
+    for th in THRESHOLDS:
+        out[f"pct_below_{str(th).replace('.', '_').removesuffix('_0')}"] = float((err < th).mean() * 100.0)
+    return out
+
+
+@dataclass
+class ViewResult:
+    """One camera's maps (H, W, ...) and the pixels they cover."""
+
+    fg: np.ndarray
+    normals: dict[str, np.ndarray]
+    """Estimator → (H, W, 3) world normals (zeros outside `fg`)."""
+    fused_conf: np.ndarray
+    albedo: np.ndarray
+    seconds: dict[str, float]
+    ps_mask: np.ndarray
+    """(H, W) bool: robust PS made its own estimate (confidence > 0) rather than falling back."""
+
+
+def _fill_range(t_map: np.ndarray, have: np.ndarray, fallback: float) -> np.ndarray:
+    """Ray lengths where the mesh was missed, from the nearest pixel where it was hit."""
+    if not have.any():
+        return np.full(t_map.shape, fallback)
+    _, labels = cv2.distanceTransformWithLabels((~have).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(have)
+    lookup = np.zeros(labels.max() + 1)
+    lookup[labels[ys, xs]] = t_map[ys, xs]
+    return lookup[labels]
+
+
+def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: MeshCaster,
+                 lights: ps.LightSet | None, olat_index: list[int], cfg: NormalsConfig) -> ViewResult:
+    """Mesh normals, LS and robust PS (when `lights` is given) and the fused map of one camera.
+    `shots` is the camera's (n_shots, H, W, 3) uint16 array (/65535), `olat_index` the rows of
+    its OLAT shots in the order of `lights`.
+
+    Garment pixels (the ingest mask) that the mesh misses get the ray length of the nearest hit
+    pixel (for the light directions), no shadow test, no mesh prior, and the view direction as
+    their mesh normal with mesh confidence 0."""
+    h, w = mask.shape
+    origin, dirs = pixel_rays(cam, w, h)
+    hit, points_hit, normal_hit, geom_hit = caster.cast(origin, dirs)
+    fg = mask.copy()
+    flat = np.flatnonzero(fg.reshape(-1))
+    n_pix = len(flat)
+    hit_flat = np.flatnonzero(hit)
+    pos_in_hit = np.full(h * w, -1)
+    pos_in_hit[hit_flat] = np.arange(len(hit_flat))
+    k_hit = pos_in_hit[flat]
+    on_mesh = k_hit >= 0
+    t_map = np.zeros(h * w)
+    t_map[hit_flat] = np.linalg.norm(points_hit - origin[None, :], axis=1)
+    centre_dist = float(np.linalg.norm(caster.vertices.mean(axis=0) - origin))
+    t_fill = _fill_range(t_map.reshape(h, w), hit.reshape(h, w), centre_dist).reshape(-1)
+    d = dirs[flat]
+    view = -d
+    points = origin[None, :] + t_fill[flat, None] * d
+    points[on_mesh] = points_hit[k_hit[on_mesh]]
+    mesh_n = view.copy()
+    mesh_n[on_mesh] = normal_hit[k_hit[on_mesh]]
+    geom_n = view.copy()
+    geom_n[on_mesh] = geom_hit[k_hit[on_mesh]]
+    mesh_conf = np.where(on_mesh, np.clip(np.sum(mesh_n * view, axis=1) / max(cfg.grazing_cos, 1e-6), 0.0, 1.0), 0.0)
+    out = {name: np.zeros((n_pix, 3)) for name in ESTIMATORS}
+    out["mesh"] = mesh_n
+    conf = cfg.mesh_weight * mesh_conf
+    albedo = np.zeros((n_pix, 3))
+    own = np.zeros(n_pix, bool)
+    seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0}
+    if lights is not None:
+        offset = cfg.shadow_offset * caster.diagonal
+        rows = np.asarray(olat_index)
+        ii, jj = np.divmod(flat, w)
+        spec_cos = float(np.cos(np.radians(cfg.specular_angle_deg))) if cfg.specular_angle_deg > 0 else 1.0
+        robust_kw = {"saturation": cfg.saturation, "dark_level": cfg.dark_level, "dark_frac": cfg.dark_frac,
+                     "min_cos": cfg.min_cos, "iterations": cfg.iterations, "tukey_c": cfg.tukey_c,
+                     "noise_floor": cfg.noise_floor, "ref_std_deg": cfg.ref_std_deg, "min_lights": cfg.min_lights}
+        for start in range(0, n_pix, cfg.chunk_pixels):
+            sl = slice(start, min(start + cfg.chunk_pixels, n_pix))
+            obs = np.stack([shots[r][ii[sl], jj[sl]] for r in rows], axis=1).astype(np.float64) / 65535.0
+            l, irr, dist = ps.light_geometry(lights, points[sl])
+            t0 = time.perf_counter()
+            ls = ps.ps_least_squares(obs, l, irr, fallback=mesh_n[sl], noise_floor=cfg.noise_floor,
+                                     ref_std_deg=cfg.ref_std_deg)
+            t1 = time.perf_counter()
+            mesh_sl = on_mesh[sl]
+            valid = np.ones(l.shape[:2], bool)
+            if cfg.shadow_rays and mesh_sl.any():
+                idx = np.flatnonzero(mesh_sl)
+                valid[idx] = caster.visible(points[sl][idx], geom_n[sl][idx], l[idx], dist[idx], offset)
+            t2 = time.perf_counter()
+            normal = np.zeros((len(obs), 3))
+            rconf = np.zeros(len(obs))
+            ralb = np.zeros((len(obs), 3))
+            for part, prior in ((mesh_sl, True), (~mesh_sl, False)):
+                if not part.any():
+                    continue
+                rob = ps.ps_robust(obs[part], l[part], irr[part], valid[part],
+                                   prior=mesh_n[sl][part] if prior else None, view=view[sl][part],
+                                   specular_cos=spec_cos if prior else 1.0,
+                                   fallback=mesh_n[sl][part], **robust_kw)
+                normal[part], rconf[part], ralb[part] = rob.normal, rob.confidence, rob.albedo
+            t3 = time.perf_counter()
+            seconds["ls"] += t1 - t0
+            seconds["shadows"] += t2 - t1
+            seconds["robust"] += t3 - t2
+            out["ls"][sl] = ls.normal
+            out["robust"][sl] = normal
+            fused, fconf = ps.fuse_normals(normal, rconf, mesh_n[sl], mesh_conf[sl], cfg.mesh_weight,
+                                           cfg.deviation_deg)
+            out["fused"][sl] = fused
+            conf[sl] = fconf
+            albedo[sl] = ralb
+            own[sl] = rconf > 0
+    else:
+        out["fused"] = mesh_n
+    maps = {}
+    for name, values in out.items():
+        full = np.zeros((h * w, 3))
+        full[flat] = values
+        maps[name] = full.reshape(h, w, 3)
+    conf_map = np.zeros(h * w)
+    conf_map[flat] = conf
+    alb_map = np.zeros((h * w, 3))
+    alb_map[flat] = albedo
+    own_map = np.zeros(h * w, bool)
+    own_map[flat] = own
+    return ViewResult(fg=fg, normals=maps, fused_conf=conf_map.reshape(h, w), albedo=alb_map.reshape(h, w, 3),
+                      seconds=seconds, ps_mask=own_map.reshape(h, w))
+
+
+class Normals(Stage):
+    name = "normals"
+    version = "2"
+    upstream = ("ingest", "sfm", "mesh")
+    config_class = NormalsConfig
+
+    def inputs(self, capture, config) -> StageInputs:
+        m = capture.manifest
+        files = ground_truth_files(capture, ("cameras.json", "scene.json"), ("normal.npy", "material.png", "mask.png"))
+        part = {"length_unit": m.length_unit,
+                "lights": [light.model_dump(mode="json") for light in m.lights],
+                "patterns": [p.model_dump(mode="json") for p in m.patterns]}
+        return StageInputs(files=tuple(files), manifest=part)
+
+    def run(self, ctx: StageContext) -> StageResult:
+        cfg: NormalsConfig = ctx.config
+        capture = ctx.capture
+        ingest = ctx.upstream["ingest"]
+        index = json.loads(ingest.artifact("index").read_text())
+        sfm_data = posed_cameras(ctx)
+        cameras = sfm_data["cameras"]
+        frame_kind = sfm_data.get("frame", {}).get("kind", "normalised")
+        caster = MeshCaster.from_ply(ctx.upstream["mesh"].artifact("mesh"), cfg.mesh_normal_smoothing)
+        ps_reason = None
+        if capture.lighting_conditions <= 1:
+            ps_reason = "the capture has a single lighting condition"
+        elif frame_kind != "stage":
+            ps_reason = ("the sfm poses are in a normalised frame, not the stage frame the lights are given in "
+                         "(give camera extrinsics, or board photos at known stage poses: board.stage_poses)")
+        if ps_reason:
+            ctx.skip_substep("photometric stereo", ps_reason + "; the output is the mesh normals")
+        out_dir = ctx.out_dir / "normals"
+        out_dir.mkdir()
+        gt = self._ground_truth(ctx, cameras)
+        errors: dict[str, dict[str, list[np.ndarray]]] = {e: {} for e in ESTIMATORS}
+        errors.update({"ps_pixels.ls": {}, "ps_pixels.robust": {}})
+        own_counts: dict[str, list[int]] = {}
+        seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0}
+        listing, gt_pixels, covered = {}, 0, 0
+        ps_views = 0
+        for cam_id, entry in ctx.progress(index["cameras"].items(), total=len(index["cameras"]), desc="views"):
+            cam = cameras.get(cam_id)
+            if cam is None or not cam.get("registered"):
+                ctx.say(f"camera {cam_id} is not registered by sfm; no normals for it")
+                continue
+            mask = cv2.imread(str(ingest.dir / entry["mask"]), cv2.IMREAD_GRAYSCALE)
+            if mask is None:
+                raise StageInputError(f"ingest mask {entry['mask']} cannot be read; re-run ingest (--force ingest)")
+            mask = mask > 127
+            olat = olat_shots(capture, entry["shots"])
+            lights = None
+            shots = None
+            if ps_reason is None:
+                if len(olat) < 3:
+                    ctx.skip_substep(f"photometric stereo of {cam_id}",
+                                     f"it has {len(olat)} one-light shots; 3 or more are needed")
+                else:
+                    lights = manifest_lights(capture, olat)
+                    shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
+            view = process_view(cam, mask, shots, caster, lights, [o[0] for o in olat], cfg)
+            ps_views += lights is not None
+            for k in seconds:
+                seconds[k] += view.seconds[k]
+            self._save(out_dir, cam_id, cam, view, listing)
+            if gt is not None and cam_id in gt["views"]:
+                g = gt["views"][cam_id]
+                inside = g["mask"] & view.fg
+                gt_pixels += int(g["mask"].sum())
+                covered += int(inside.sum())
+                mats = g["material"][inside]
+                own = view.ps_mask[inside]
+                for name in ESTIMATORS:
+                    if name in ("ls", "robust") and lights is None:
+                        continue
+                    est = ps.normalize(view.normals[name][inside] @ gt["R"].T)
+                    err = ps.angular_error_deg(est, g["normal"][inside])
+                    groups = {"all": np.ones(len(err), bool)}
+                    groups.update({kind: mats == mat_id for mat_id, kind in gt["kinds"].items()})
+                    for group, sel in groups.items():
+                        errors[name].setdefault(group, []).append(err[sel])
+                        if name in ("ls", "robust"):
+                            # The same pixels for both: where robust PS made its own estimate.
+                            errors[f"ps_pixels.{name}"].setdefault(group, []).append(err[sel & own])
+                            if name == "robust":
+                                own_counts.setdefault(group, [0, 0])
+                                own_counts[group][0] += int((sel & own).sum())
+                                own_counts[group][1] += int(sel.sum())
+        (out_dir / "index.json").write_text(json.dumps({"frame": "sfm world frame (see sfm cameras.json)",
+                                                        "dtype": "float16", "cameras": listing}, indent=1))
+        metrics: dict[str, float | int | None] = {"normals.views": len(listing), "normals.ps_views": ps_views}
+        if ps_views:
+            metrics["normals.ls.seconds"] = seconds["ls"]
+            metrics["normals.robust.seconds"] = seconds["robust"]
+            metrics["normals.shadow_rays.seconds"] = seconds["shadows"]
+        if gt is None:
+            ctx.skip_substep("normal accuracy", "the capture has no ground-truth normals")
+        elif gt_pixels:
+            metrics["normals.coverage"] = covered / gt_pixels
+            for group, (n_own, n_all) in own_counts.items():
+                key = "normals.ps_pixels.fraction" if group == "all" else f"normals.ps_pixels.{group}.fraction"
+                metrics[key] = n_own / n_all if n_all else None
+            for name, groups in errors.items():
+                for group, parts in groups.items():
+                    stats = error_stats(np.concatenate(parts)) if parts else {}
+                    for key, value in stats.items():
+                        prefix = f"normals.{name}" if group == "all" else f"normals.{name}.{group}"
+                        metrics[f"{prefix}.{key}"] = value
+                        if name == "fused" and group == "all":
+                            metrics[f"normals.{key}"] = value
+            m = metrics
+            summary = ", ".join(f"{e} {m[f'normals.{e}.mae_deg']:.2f}°" for e in ESTIMATORS
+                                if f"normals.{e}.mae_deg" in m)
+            ctx.say(f"mean angular error: {summary}")
+        return StageResult(artifacts={"normals": "normals", "index": "normals/index.json"}, metrics=metrics)
+
+    @staticmethod
+    def _save(out_dir, cam_id, cam, view: ViewResult, listing: dict) -> None:
+        R = np.asarray(cam["R"], float)
+        world = view.normals["fused"]
+        camera = world @ R.T * view.fg[..., None]
+        files = {"world": f"{cam_id}_world.npy", "camera": f"{cam_id}_camera.npy",
+                 "confidence": f"{cam_id}_confidence.npy", "albedo": f"{cam_id}_albedo.npy",
+                 "mesh": f"{cam_id}_mesh.npy"}
+        np.save(out_dir / files["world"], world.astype(np.float16))
+        np.save(out_dir / files["camera"], camera.astype(np.float16))
+        np.save(out_dir / files["confidence"], view.fused_conf.astype(np.float16))
+        np.save(out_dir / files["albedo"], np.minimum(view.albedo, 65000.0).astype(np.float16))
+        np.save(out_dir / files["mesh"], view.normals["mesh"].astype(np.float16))
+        listing[cam_id] = files
+
+    @staticmethod
+    def _ground_truth(ctx: StageContext, cameras: dict):
+        """GT normals, masks and material kinds per view, and the rotation sfm frame → GT frame."""
+        gt_dir = ctx.capture.manifest.ground_truth
+        if not gt_dir or f"{gt_dir}/cameras.json" not in ctx.declared_inputs:
+            return None
+        gt_cams = json.loads(ctx.input_path(f"{gt_dir}/cameras.json").read_text())
+        ids = [k for k, c in cameras.items() if c.get("registered") and k in gt_cams]
+        if len(ids) < 3:
+            ctx.skip_substep("normal accuracy", f"only {len(ids)} cameras registered (3 needed to align)")
+            return None
+        _, R, _ = umeyama(np.array([cameras[k]["center"] for k in ids]), np.array([gt_cams[k]["center"] for k in ids]))
+        kinds = {}
+        scene_rel = f"{gt_dir}/scene.json"
+        if scene_rel in ctx.declared_inputs:
+            scene = json.loads(ctx.input_path(scene_rel).read_text())
+            kinds = {int(k): v.get("kind", v.get("name", k)) for k, v in scene.get("materials", {}).items()}
+        views = {}
+        for cam_id in ids:
+            rels = {n: f"{gt_dir}/views/{cam_id}/{n}" for n in ("normal.npy", "material.png", "mask.png")}
+            if not all(r in ctx.declared_inputs for r in rels.values()):
+                continue
+            normal = np.load(ctx.input_path(rels["normal.npy"])).astype(np.float64)
+            mask = cv2.imread(str(ctx.input_path(rels["mask.png"])), cv2.IMREAD_GRAYSCALE) > 127
+            material = cv2.imread(str(ctx.input_path(rels["material.png"])), cv2.IMREAD_GRAYSCALE)
+            mask &= np.linalg.norm(normal, axis=2) > 0.5
+            views[cam_id] = {"normal": normal, "mask": mask, "material": material}
+        return {"R": R, "kinds": kinds, "views": views}

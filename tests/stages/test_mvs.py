@@ -1,0 +1,224 @@
+"""The multi-view stereo core (stages/mvs.py) on analytic scenes with known depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stages import mvs
+
+W, H, F = 96, 72, 90.0
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)):
+    """World-to-camera R, t (OpenCV axes) for a camera at `eye` looking at `target`."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    fwd = target - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    R = np.stack([right, down, fwd])
+    return R, -R @ eye
+
+
+def pinhole(R, t, width=W, height=H, f=F):
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    return mvs.View(K=K, R=R, t=t, width=width, height=height)
+
+
+def rays(view):
+    """World ray directions (H, W, 3) with camera z = 1, and the camera centre."""
+    v, u = np.mgrid[0:view.height, 0:view.width].astype(float)
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1)
+    cam = pix @ np.linalg.inv(view.K).T
+    return cam @ view.R, view.center
+
+
+def texture(p):
+    """A smooth random-phase texture on world points (..., 3), values in 0.1..0.9."""
+    rng = np.random.default_rng(3)
+    value = np.zeros(p.shape[:-1])
+    for _ in range(24):
+        k = rng.normal(0, 30.0, 3)
+        value += np.sin(p @ k + rng.uniform(0, 2 * np.pi))
+    return 0.5 + 0.4 * np.tanh(value / 3)
+
+
+# -- a textured slanted plane ----------------------------------------------------------------
+
+PLANE_N = np.array([0.25, -0.15, 1.0]) / np.linalg.norm([0.25, -0.15, 1.0])
+PLANE_D = 2.0  # n . X = d
+
+
+def render_plane(view):
+    """Image and exact depth of the plane n.X = d seen by `view`."""
+    dirs, c = rays(view)
+    s = (PLANE_D - PLANE_N @ c) / (dirs @ PLANE_N)  # camera z of the hit (dirs have z = 1)
+    points = c + s[..., None] * dirs
+    return texture(points)[..., None].astype(np.float32), s.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def plane_rig():
+    views, depths = [], []
+    for eye in ([0, 0, 0], [0.25, 0, 0], [-0.25, 0, 0], [0, 0.2, 0], [0, -0.2, 0]):
+        R, t = look_at(eye, np.array(eye) + [0, 0, 1.0])
+        v = pinhole(R, t)
+        v.image, d = render_plane(v)
+        views.append(v)
+        depths.append(d)
+    return views, depths
+
+
+def test_plane_sweep_recovers_a_slanted_plane(plane_rig):
+    views, depths = plane_rig
+    truth = depths[0]
+    near = np.full((H, W), 1.6, np.float32)
+    far = np.full((H, W), 2.6, np.float32)
+    depth, cost = mvs.plane_sweep(views[0], views[1:], near, far, 64, window=7, top_k=2,
+                                  device=torch.device("cpu"))
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True  # every source sees these pixels
+    good = depth > 0
+    assert good[inner].mean() > 0.97
+    rel = np.abs(depth - truth)[inner & good] / truth[inner & good]
+    # Hypothesis step 1.0 / 63 = 0.016 (0.8 % of depth): with the parabola refinement the
+    # measured relative error is 0.0013 median, 0.0046 at the 95th percentile.
+    assert np.median(rel) < 0.003
+    assert np.percentile(rel, 95) < 0.01
+    assert np.all(np.isfinite(depth)) and np.all(np.isfinite(cost))
+    assert cost[inner & good].mean() < 0.1
+
+
+def test_plane_sweep_is_deterministic(plane_rig):
+    views, _ = plane_rig
+    near = np.full((H, W), 1.6, np.float32)
+    far = np.full((H, W), 2.6, np.float32)
+    a = mvs.plane_sweep(views[0], views[1:3], near, far, 16, device=torch.device("cpu"))
+    b = mvs.plane_sweep(views[0], views[1:3], near, far, 16, device=torch.device("cpu"))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_plane_sweep_rejects_a_range_that_misses_the_surface(plane_rig):
+    views, _ = plane_rig
+    near = np.full((H, W), 1.0, np.float32)
+    far = np.full((H, W), 1.4, np.float32)  # the plane lies beyond
+    depth, cost = mvs.plane_sweep(views[0], views[1:], near, far, 16, device=torch.device("cpu"))
+    # Wins at the far end are rejected; the rest are poor matches a cost threshold removes.
+    assert ((depth > 0) & (cost < 0.3)).mean() < 0.05
+
+
+def test_consistency_filter_drops_depths_the_neighbours_contradict(plane_rig):
+    views, depths = plane_rig
+    corrupted = [d.copy() for d in depths]
+    corrupted[0][20:40, 30:60] *= 1.05
+    neighbours = [[j for j in range(len(views)) if j != i] for i in range(len(views))]
+    out = mvs.consistency_filter(views, corrupted, neighbours, max_px=1.0, max_depth_rel=0.005, min_views=2,
+                                 device=torch.device("cpu"))
+    assert (out[0][20:40, 30:60] == 0).all()
+    keep = out[0] > 0
+    keep[20:40, 30:60] = True
+    assert keep[10:-10, 10:-10].mean() > 0.98
+    np.testing.assert_array_equal(out[0][keep & (out[0] > 0)], corrupted[0][keep & (out[0] > 0)])
+
+
+# -- a sphere: hull, depth bounds, fusion ------------------------------------------------------
+
+RADIUS = 0.5
+
+
+def render_sphere(view):
+    """Mask and exact depth (camera z, 0 off the sphere) of the sphere of RADIUS at the origin."""
+    dirs, c = rays(view)
+    a = np.sum(dirs * dirs, axis=-1)
+    b = 2 * dirs @ c
+    disc = b * b - 4 * a * (c @ c - RADIUS ** 2)
+    hit = disc > 0
+    s = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)
+    return hit, s.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def sphere_rig():
+    views, depths = [], []
+    for k in range(12):
+        az, el = 2 * np.pi * k / 12, np.radians(25.0 if k % 2 else -20.0)
+        eye = 2.5 * np.array([np.cos(el) * np.cos(az), np.sin(el), np.cos(el) * np.sin(az)])
+        R, t = look_at(eye, np.zeros(3))
+        v = pinhole(R, t)
+        v.mask, d = render_sphere(v)
+        views.append(v)
+        depths.append(d)
+    return views, depths
+
+
+def test_visual_hull_and_depth_bounds_of_a_sphere(sphere_rig):
+    views, depths = sphere_rig
+    import cv2
+
+    dilated = [mvs.View(v.K, v.R, v.t, v.width, v.height,
+                        mask=cv2.dilate(v.mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0) for v in views]
+    hull = mvs.visual_hull(dilated, [-1, -1, -1], [1, 1, 1], 64, device=torch.device("cpu"))
+    lo, hi = hull.occupied_bounds()
+    assert np.all(np.abs(lo + RADIUS) < 0.08) and np.all(np.abs(hi - RADIUS) < 0.08)
+    near, far = mvs.hull_depth_bounds(dilated[0], hull, device=torch.device("cpu"))
+    inner = cv2.erode(views[0].mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # off grazing rays
+    on = inner & (near > 0)
+    assert on.sum() == inner.sum()
+    # The hull (masks grown by a pixel) contains the sphere: the ray enters it before the
+    # surface, close to it (a 12-view hull bulges between the views) and leaves behind it.
+    gap = depths[0][on] - near[on]
+    # Measured: at least -0.29 voxel (trilinear occupancy), median 0.95 voxel.
+    assert gap.min() > -hull.voxel and np.median(gap) < 3 * hull.voxel
+    assert np.all(far[on] > depths[0][on])
+
+
+def test_tsdf_fusion_of_exact_depths_gives_the_sphere(sphere_rig):
+    views, depths = sphere_rig
+    V, faces, _ = mvs.fuse_tsdf(views, depths, voxel=0.02, trunc=0.06)
+    assert len(faces) > 1000
+    radius = np.linalg.norm(V, axis=1)
+    assert np.abs(radius - RADIUS).mean() < 0.006  # measured 0.0026 with 0.02 voxels
+    V2, F2, _ = mvs.clean_mesh(V, faces, target_faces=2000)
+    assert len(F2) <= 2000 and len(F2) > 1500
+    pts = mvs.sample_surface(V2, F2, 5000, seed=1)
+    assert np.abs(np.linalg.norm(pts, axis=1) - RADIUS).mean() < 0.01
+
+
+def test_clean_mesh_drops_small_components():
+    big = _grid_sheet(40, 1.0)
+    small = _grid_sheet(3, 0.02)
+    V = np.concatenate([big[0], small[0] + [2.0, 0, 0]])
+    Fc = np.concatenate([big[1], small[1] + len(big[0])])
+    V2, F2, _ = mvs.clean_mesh(V, Fc, min_component_rel=0.05)
+    assert len(F2) == len(big[1])
+    assert V2[:, 0].max() <= 1.0 + 1e-9
+
+
+def _grid_sheet(n, size):
+    u, v = np.meshgrid(np.linspace(0, size, n + 1), np.linspace(0, size, n + 1))
+    V = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return V, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_surface_distances_and_sampling_are_deterministic():
+    V, Fc = _grid_sheet(10, 1.0)
+    a = mvs.sample_surface(V, Fc, 2000, seed=5)
+    b = mvs.sample_surface(V, Fc, 2000, seed=5)
+    np.testing.assert_array_equal(a, b)
+    assert np.all((a[:, :2] >= 0) & (a[:, :2] <= 1)) and np.all(a[:, 2] == 0)
+    same = mvs.surface_distances(a, mvs.sample_surface(V, Fc, 2000, seed=6), threshold=0.05)
+    assert same["fscore"] > 0.99 and same["chamfer"] < 0.02  # nearest-neighbour spacing of 2000 points: 0.011
+    shifted = mvs.surface_distances(a + [0, 0, 0.05], a, threshold=0.02)
+    assert shifted["fscore"] == 0.0 and abs(shifted["chamfer"] - 0.05) < 1e-9
+
+
+def test_select_sources_prefers_nearby_views(sphere_rig):
+    views, _ = sphere_rig
+    picked = mvs.select_sources(views, 0, 4, target=np.zeros(3))
+    assert set(picked) == {1, 11, 2, 10}

@@ -1,0 +1,149 @@
+"""Stage nerf on the tiny capture after the real chain (ingest → calibrate → sfm → mesh →
+normals): training, evaluation metrics, the checkpoint loader, material swapping, determinism,
+resumable training and the frame rule."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from pipeline.config import RunConfig
+from pipeline.errors import StageInputError
+from pipeline.manifest import load_manifest
+from pipeline.stage import StageContext, UpstreamView
+from stages.nerf import Nerf, NerfConfig, load_model, swap_material
+from tests.stages.conftest import CHAIN, run_stages, stage_dir
+
+# Small and short: 8-level hash grid, 1024-ray batches, 60 steps (~70 s training on 2 cores under
+# load 12; much less on an idle machine).
+FAST = ["nerf.steps=60", "nerf.batch_rays=1024", "nerf.levels=8", "nerf.log2_table=14", "nerf.max_resolution=512",
+        "nerf.checkpoint_every=40", "nerf.render_previews=2"]
+
+
+@pytest.fixture(scope="module")
+def tiny_nerf(tiny_capture, tiny_chain):
+    args = [a for item in FAST for a in ("--set", item)]
+    metrics = run_stages(tiny_capture, tiny_chain, CHAIN + ",nerf", *args)
+    return tiny_chain, stage_dir(tiny_chain, "nerf"), metrics
+
+
+def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
+    work, folder, m = tiny_nerf
+    for key in ("nerf.psnr", "nerf.ssim", "nerf.relight_psnr", "nerf.flicker", "nerf.train_seconds"):
+        assert m[key] is not None and np.isfinite(m[key]), key
+    assert "nerf.lpips" in m  # None unless an offline-weights LPIPS is installed (skipped with the reason)
+    assert any(k.startswith("nerf.psnr.") for k in m)  # per material
+    # Measured after 80 steps on the cut (seed 0): psnr 23.3, relight 23.8, ssim 0.71 (sequin glints
+    # 17.0 dB, the other fabrics 27.7-30.9 dB); 60 steps are run here, so the bounds keep ~3 dB margin.
+    assert m["nerf.psnr"] > 20.0
+    assert m["nerf.relight_psnr"] > 20.0
+    assert m["nerf.ssim"] > 0.55
+    log = json.loads((folder / "train_log.json").read_text())
+    assert log["history"][-1]["step"] == 60
+    assert all(np.isfinite(h["recon"]) for h in log["history"])  # (batch PSNR itself is too noisy to compare)
+    assert list((folder / "renders").glob("*.png"))
+    assert not (work / "resume").exists() or not any((work / "resume").iterdir())  # cleaned after success
+    record = json.loads((folder / "_record.json").read_text())
+    skipped = {n["skipped"] for n in record["notes"]}
+    assert "normal agreement" not in skipped  # the normals stage's maps are used
+
+
+def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
+    from pipeline.manifest import load_manifest
+    from stages.nerf.data import LightTable, MeshCaster, pattern_lights, pattern_matrix
+    from stages.nerf.train import TrainSettings, render_view
+
+    work, folder, _ = tiny_nerf
+    model, extra = load_model(folder / "model.pt")
+    assert model.spec.material_names == [m["id"] for m in yaml.safe_load((tiny_capture / "capture.yaml").read_text())["materials"]]
+    capture = load_manifest(tiny_capture)
+    cams = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
+    cam = dict(cams["cam08"], width=120, height=90, fx=cams["cam08"]["fx"] / 4, fy=cams["cam08"]["fy"] / 4,
+               cx=cams["cam08"]["cx"] / 4, cy=cams["cam08"]["cy"] / 4)
+    ids = pattern_lights(capture, ["dyn_t000"])
+    lights = LightTable.from_capture(capture, ids)
+    W = pattern_matrix(capture, ["dyn_t000"], ids)
+    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply")
+    s = TrainSettings(samples=extra["samples"])
+    args = (caster, lights, W, s, extra["half_width"], extra["shadow_offset"], extra["bbox_margin"])
+    image = render_view(model, cam, *args)
+    assert image.shape == (1, 90, 120, 3) and np.isfinite(image).all() and image.max() > 0
+    codes = swap_material(model, 0, 1)
+    assert torch.equal(codes[0], model.codes[1].detach())
+    swapped = render_view(model, cam, *args, code_override=codes)
+    assert np.isfinite(swapped).all()
+
+
+def _train_data(tiny_nerf, tiny_capture, cams=("cam00", "cam03")):
+    from pipeline.manifest import load_manifest
+    from stages.nerf.data import LightTable, MeshCaster, pattern_lights, pattern_matrix
+    from stages.nerf.train import build_training_set
+
+    work, _, _ = tiny_nerf
+    capture = load_manifest(tiny_capture)
+    ingest = stage_dir(work, "ingest")
+    index = json.loads((ingest / "index.json").read_text())
+    posed = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
+    doc = {"cameras": {k: v for k, v in posed.items() if k in cams}}
+    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply")
+    patterns = ["olat_L00", "all_on"] if "olat_L00" in capture.patterns else list(capture.patterns)[:2]
+    lights = LightTable.from_capture(capture, pattern_lights(capture, patterns))
+    data = build_training_set(doc, index, ingest, caster, list(cams), patterns, lights, 0.003, 0.03,
+                              weights=pattern_matrix(capture, patterns, lights.ids))
+    return data, caster
+
+
+def _model(caster, seed=0):
+    from stages.nerf.field import FieldSpec, GarmentField
+
+    torch.manual_seed(seed)
+    spec = FieldSpec(bbox_min=caster.bbox_min.tolist(), bbox_max=caster.bbox_max.tolist(), n_materials=2, levels=4,
+                     log2_table=12, max_resolution=64, hidden=16, density_bias=5.0)
+    return GarmentField(spec)
+
+
+def test_training_is_deterministic_and_resumes_after_an_interruption(tiny_nerf, tiny_capture, tmp_path):
+    from stages.nerf.train import TrainSettings, train
+
+    data, caster = _train_data(tiny_nerf, tiny_capture)
+    s = TrainSettings(steps=12, batch_rays=256, checkpoint_every=4)
+    a, b = _model(caster), _model(caster)
+    train(a, data, s, 0.006)
+    train(b, data, s, 0.006)
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), name
+    c = _model(caster)
+    resume = tmp_path / "resume"
+    with pytest.raises(KeyboardInterrupt):
+        train(c, data, s, 0.006, resume=resume, stop_after=6, meta={"k": 1})
+    assert (resume / "train_state.pt").is_file()
+    c = _model(caster, seed=123)  # a fresh process would start from other weights: the checkpoint wins
+    out = train(c, data, s, 0.006, resume=resume, meta={"k": 1})
+    assert out["resumed_from"] == 6
+    for (name, x), (_, y) in zip(a.state_dict().items(), c.state_dict().items()):
+        assert torch.equal(x, y), name
+
+
+def test_normalised_frame_is_refused_with_a_reason(tiny_nerf, tiny_capture, tmp_path):
+    work, _, _ = tiny_nerf
+    sfm = tmp_path / "sfm"
+    sfm.mkdir()
+    doc = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())
+    doc["frame"]["kind"] = "normalised"
+    (sfm / "cameras.json").write_text(json.dumps(doc))
+    upstream = {"sfm": UpstreamView("sfm", "cached", "", sfm, {"cameras": "cameras.json"}, {})}
+    for name in ("ingest", "mesh", "normals"):
+        folder = stage_dir(work, name)
+        upstream[name] = UpstreamView(name, "cached", "", folder,
+                                      json.loads((folder / "_record.json").read_text())["artifacts"], {})
+    (tmp_path / "out").mkdir()
+    ctx = StageContext(name="nerf", capture=load_manifest(tiny_capture), config=NerfConfig(steps=1),
+                       run_config=RunConfig(threads=1), out_dir=tmp_path / "out", upstream=upstream,
+                       log=logging.getLogger("test_nerf"), log_path=tmp_path / "log", declared_inputs=frozenset())
+    with pytest.raises(StageInputError, match="stage frame.*lights cannot be placed"):
+        Nerf().run(ctx)
