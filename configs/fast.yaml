@@ -7,9 +7,12 @@ mesh:
   num_depths: 24
   voxel_rel: 0.007
   hull_resolution: 96
-# nerf: about a 2 min training budget on 2 cores: a smaller hash grid, half-size batches, fewer steps.
+# nerf: a 2 min training budget on 2 cores: a smaller hash grid, half-size batches, fewer steps.
+# On small: 600 steps at 2 samples per ray → 26.4 dB (sRGB) in 27 s of training (4 samples: 26.3 dB);
+# 300 steps → 25.5 dB.
 nerf:
-  steps: 300
+  steps: 600
+  samples: 2
   batch_rays: 2048
   levels: 8
   log2_table: 15

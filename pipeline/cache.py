@@ -91,6 +91,7 @@ class WorkStore:
         self.root = work_dir
         self.stages_dir = work_dir / "stages"
         self.tmp_dir = work_dir / "tmp"
+        self.resume_root = work_dir / "resume"
         self.logs_dir = work_dir / "logs"
         self.report_dir = work_dir / "report"
         self.hash_cache_path = work_dir / "file_hashes.json"
@@ -101,6 +102,10 @@ class WorkStore:
 
     def log_path(self, stage: str, key: str) -> Path:
         return self.logs_dir / stage / f"{key[:KEY_DIR_LENGTH]}.log"
+
+    def resume_dir(self, stage: str, key: str) -> Path:
+        """Where a stage may keep state to continue an interrupted run of this key (see StageContext)."""
+        return self.resume_root / f"{stage}-{key[:KEY_DIR_LENGTH]}"
 
     def lookup(self, stage: str, key: str) -> CacheLookup:
         folder = self.stage_dir(stage, key)

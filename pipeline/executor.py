@@ -46,6 +46,7 @@ class StageJob:
     log_path: Path
     declared_inputs: frozenset[str]
     header: str = ""
+    resume_dir: Path | None = None
 
 
 @dataclass
@@ -102,7 +103,7 @@ def _child_main(job: StageJob, conn, parent_pid: int) -> None:
 
     ctx = StageContext(name=job.stage.name, capture=job.capture, config=job.config, run_config=job.run_config,
                        out_dir=job.out_dir, upstream=job.upstream, log=log, log_path=job.log_path,
-                       declared_inputs=job.declared_inputs, terminal=terminal)
+                       declared_inputs=job.declared_inputs, terminal=terminal, resume_dir=job.resume_dir)
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     try:

@@ -122,7 +122,8 @@ def execute_stage(task: StageTask) -> tuple[StageReport, dict | None]:
     atomic_write_json(tmp / "config.json", {task.name: config_to_dict(cfg), "run": config_to_dict(task.run_config)})
     job = StageJob(stage=stage, capture=task.capture, config=cfg, run_config=task.run_config, out_dir=tmp,
                    upstream=task.upstream, log_path=log_path, declared_inputs=frozenset(task.inputs.files),
-                   header=f"stage {task.name} v{stage.version} key {task.key} ({task.reason})")
+                   header=f"stage {task.name} v{stage.version} key {task.key} ({task.reason})",
+                   resume_dir=store.resume_dir(task.name, task.key))
     started = time.time()
     try:
         outcome = run_stage_in_child(job)
@@ -142,6 +143,7 @@ def execute_stage(task: StageTask) -> tuple[StageReport, dict | None]:
         "log": str(log_path),
     }
     final = store.publish(tmp, task.name, task.key, record)
+    shutil.rmtree(store.resume_dir(task.name, task.key), ignore_errors=True)  # its output is complete now
     return StageReport("ran", task.reason, outcome.seconds, task.key, str(final), str(log_path)), record
 
 

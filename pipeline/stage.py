@@ -98,6 +98,10 @@ class StageContext:
     declared_inputs: frozenset[str]
     terminal: TextIO = field(default_factory=lambda: sys.stderr)
     notes: list[dict[str, str]] = field(default_factory=list)
+    resume_dir: Path | None = None
+    """A folder (not yet created) for state that lets an interrupted run of this stage and key
+    continue, e.g. training checkpoints: it survives a failure or an interruption and is removed
+    when the stage's output is published. None outside the runner."""
 
     @property
     def threads(self) -> int:

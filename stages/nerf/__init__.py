@@ -21,7 +21,7 @@ Design (see `field.py` for the model and `train.py` for the loop):
   response along the dynamic sequence's light path (its light labels only, never its images),
   and an assignment-entropy term;
 - checkpoints: `model.pt` (`load_model` rebuilds it, `torch.load(weights_only=True)`); training
-  state is saved every `checkpoint_every` steps in `WORK/resume/nerf-KEY/` so that an
+  state is saved every `checkpoint_every` steps in `ctx.resume_dir` (`WORK/resume/nerf-KEY/`) so that an
   interrupted run continues where it stopped; deterministic for a seed on the CPU.
 
 Evaluation (ground truth = the capture's own shots of the test cameras under test patterns,
@@ -34,7 +34,6 @@ otherwise), `nerf.relight_psnr` on the dynamic sequence, `nerf.flicker`, per-mat
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -217,7 +216,7 @@ def swap_material(model: GarmentField, region: int | str, material: int | str) -
 
 class Nerf(Stage):
     name = "nerf"
-    version = "1"
+    version = "2"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -315,7 +314,7 @@ class Nerf(Stage):
             s.dynamic_lights = {k: v.to(device) for k, v in dyn.torch(device).items()}
         if normals is None:
             ctx.skip_substep("normal agreement", "normals stage output not available" if cfg.w_normals > 0 else "w_normals is 0")
-        resume = self._resume_dir(ctx)
+        resume = ctx.resume_dir  # the runner removes it once the output is published
         meta = {"config": config_to_dict(cfg, output_only=True), "rays": data.n_rays}
         result = train(model, data, s, half_width, resume=resume, progress=ctx.progress, meta=meta)
         if result["resumed_from"]:
@@ -337,21 +336,11 @@ class Nerf(Stage):
         del data
         metrics.update(self._evaluate(ctx, model, s, caster, cams_doc, index, test_cams, train_cams, half_width,
                                       shadow_offset, margin))
-        if resume is not None:
-            shutil.rmtree(resume, ignore_errors=True)
         artifacts = {"checkpoint": "model.pt", "train_log": "train_log.json", "renders": "renders",
                      "evaluation": "evaluation.json"}
         return StageResult(artifacts=artifacts, metrics=metrics)
 
     # ------------------------------------------------------------------------------------------
-
-    @staticmethod
-    def _resume_dir(ctx) -> Path | None:
-        """WORK/resume/nerf-KEY: the temp output folder is named STAGE-KEY-PID-TIME by the cache."""
-        parts = ctx.out_dir.name.split("-")
-        if len(parts) < 2 or ctx.out_dir.parent.name != "tmp":
-            return None
-        return ctx.out_dir.parent.parent / "resume" / f"nerf-{parts[1]}"
 
     @staticmethod
     def _dynamic_lights(capture) -> LightTable | None:
@@ -407,7 +396,10 @@ class Nerf(Stage):
         lp = Lpips()
         if not lp.available:
             ctx.skip_substep("nerf.lpips", lp.reason)
+        # Headline metrics on display-referred (sRGB-encoded) images, as nerfstudio and
+        # instant-ngp report them; linear-light PSNR (`*_linear`) flatters a dark garment.
         static_err, dyn_err = [0.0, 0], [0.0, 0]
+        static_lin, dyn_lin = [0.0, 0], [0.0, 0]
         ssims, lpipss, per_mat = [], [], {}
         previews = 0
         seq = {}
@@ -433,15 +425,16 @@ class Nerf(Stage):
             n_rendered += len(pats)
             for sh, pred in zip(eval_shots, images):
                 gt = np.asarray(shots[sh["index"]]).astype(np.float32) / 65535.0
-                err = mse(pred, gt, mask)
+                pred_d, gt_d = to_display(pred), to_display(gt)
                 dynamic = sh.get("time") is not None
-                acc = dyn_err if dynamic else static_err
-                acc[0] += err[0]
-                acc[1] += err[1]
+                for acc, err in ((dyn_err if dynamic else static_err, mse(pred_d, gt_d, mask)),
+                                 (dyn_lin if dynamic else static_lin, mse(pred, gt, mask))):
+                    acc[0] += err[0]
+                    acc[1] += err[1]
                 rec = {"camera": cam_id, "pattern": sh["pattern"], "time": sh.get("time"),
-                       "psnr": psnr(pred, gt, mask)}
+                       "psnr": psnr(pred_d, gt_d, mask), "psnr_linear": psnr(pred, gt, mask)}
                 if not dynamic:
-                    rec["ssim"] = ssim(pred, gt, mask)
+                    rec["ssim"] = ssim(pred_d, gt_d, mask)
                     ssims.append(rec["ssim"])
                     if lp.available:
                         rec["lpips"] = lp(pred, gt)
@@ -451,20 +444,21 @@ class Nerf(Stage):
                             if mid == 0:
                                 continue
                             sel = mask & (material == mid)
-                            e = mse(pred, gt, sel)
+                            e = mse(pred_d, gt_d, sel)
                             acc_m = per_mat.setdefault(kinds.get(int(mid), str(int(mid))), [0.0, 0])
                             acc_m[0] += e[0]
                             acc_m[1] += e[1]
                 else:
-                    seq.setdefault(cam_id, []).append((sh["time"], pred, gt, mask))
+                    seq.setdefault(cam_id, []).append((sh["time"], pred_d, gt_d, mask))
                 report["views"].append(rec)
                 if previews < cfg.render_previews and (not dynamic or previews == cfg.render_previews - 1):
-                    side = np.concatenate([to_display(pred), to_display(gt)], axis=1)
+                    side = np.concatenate([pred_d, gt_d], axis=1)
                     cv2.imwrite(str(renders / f"{cam_id}_{sh['pattern']}.png"),
                                 np.round(side[..., ::-1] * 255).astype(np.uint8))
                     previews += 1
         if static_err[1]:
             metrics["nerf.psnr"] = -10 * np.log10(max(static_err[0] / static_err[1], 1e-12))
+            metrics["nerf.psnr_linear"] = -10 * np.log10(max(static_lin[0] / static_lin[1], 1e-12))
             metrics["nerf.ssim"] = float(np.mean(ssims))
             metrics["nerf.lpips"] = float(np.mean(lpipss)) if lpipss else None
             for kind, (se, n) in per_mat.items():
@@ -473,6 +467,7 @@ class Nerf(Stage):
             ctx.skip_substep("novel-view evaluation", "no test-camera shot under a static test pattern")
         if dyn_err[1]:
             metrics["nerf.relight_psnr"] = -10 * np.log10(max(dyn_err[0] / dyn_err[1], 1e-12))
+            metrics["nerf.relight_psnr_linear"] = -10 * np.log10(max(dyn_lin[0] / dyn_lin[1], 1e-12))
             flick, ratio = [], []
             for frames in seq.values():
                 frames.sort(key=lambda f: f[0])
@@ -486,8 +481,9 @@ class Nerf(Stage):
         if n_rendered:
             metrics["nerf.eval_render_ms_per_image"] = 1000 * t_render / n_rendered
         report["lpips_variant"] = lp.variant or None
-        report["metric_notes"] = ("linear images clipped to [0, 1], peak 1, over ground-truth garment pixels; "
-                                  "SSIM: Gaussian σ=1.5 window, mean over the mask dilated by 5 px")
+        report["metric_notes"] = ("PSNR, SSIM, LPIPS and flicker on sRGB-encoded images of the linear renders "
+                                  "clipped to [0, 1] (peak 1), over ground-truth garment pixels; *_linear: on the "
+                                  "linear images; SSIM: Gaussian σ=1.5 window, mean over the mask dilated by 5 px")
         (ctx.out_dir / "evaluation.json").write_text(json.dumps(report, indent=1))
         summary = ", ".join(f"{k.split('.', 1)[1]} {v:.3f}" for k, v in metrics.items()
                             if k in ("nerf.psnr", "nerf.ssim", "nerf.lpips", "nerf.relight_psnr") and v is not None)

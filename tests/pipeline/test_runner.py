@@ -110,6 +110,19 @@ def test_a_stage_that_raises_halfway_leaves_no_output_folder(capture_dir, capsys
     assert ran(stages) == ["mesh", "evaluate"]
 
 
+def test_resume_state_survives_a_failure_and_goes_with_success(capture_dir, capsys):
+    code = main(["run", str(capture_dir), "--set", "mesh.fail_halfway=true"], registry=toy_registry())
+    capsys.readouterr()
+    assert code == 1
+    resume = list((capture_dir / ".pipeline" / "resume").iterdir())
+    assert [d.name.split("-")[0] for d in resume] == ["mesh"]
+    assert (resume[0] / "attempts.txt").read_text() == "1"
+    run_json(capture_dir, capsys=capsys)
+    folder = next((capture_dir / ".pipeline" / "stages" / "mesh").iterdir())
+    assert (folder / "attempt.txt").read_text() == "2"  # the second attempt saw the first one's state
+    assert not resume[0].exists()  # removed once the output was published
+
+
 def test_a_crashing_stage_fails_alone(capture_dir, capsys):
     code = main(["run", str(capture_dir), "--set", "mesh.crash=true"], registry=toy_registry())
     err = capsys.readouterr().err

@@ -129,6 +129,12 @@ class ToyMesh(Stage):
         return StageInputs(files=(), manifest=None)
 
     def run(self, ctx):
+        if ctx.resume_dir is not None:  # counts attempts of this key across failed runs
+            ctx.resume_dir.mkdir(parents=True, exist_ok=True)
+            attempts = ctx.resume_dir / "attempts.txt"
+            attempt = int(attempts.read_text()) + 1 if attempts.exists() else 1
+            attempts.write_text(str(attempt))
+            (ctx.out_dir / "attempt.txt").write_text(str(attempt))
         misbehave(ctx, ctx.out_dir / "partial.txt")
         stats = json.loads(ctx.upstream["ingest"].artifact("stats").read_text())
         calib = ctx.upstream["calibrate"]

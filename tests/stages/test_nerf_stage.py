@@ -38,11 +38,13 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
         assert m[key] is not None and np.isfinite(m[key]), key
     assert "nerf.lpips" in m  # None unless an offline-weights LPIPS is installed (skipped with the reason)
     assert any(k.startswith("nerf.psnr.") for k in m)  # per material
-    # Measured after 80 steps on the cut (seed 0): psnr 23.3, relight 23.8, ssim 0.71 (sequin glints
-    # 17.0 dB, the other fabrics 27.7-30.9 dB); 60 steps are run here, so the bounds keep ~3 dB margin.
-    assert m["nerf.psnr"] > 20.0
-    assert m["nerf.relight_psnr"] > 20.0
-    assert m["nerf.ssim"] > 0.55
+    # Measured with these settings on tiny after the real chain (seed 0, 60 steps): PSNR 18.4 dB,
+    # relight 18.5 dB, SSIM 0.43 on sRGB-encoded images (linear: 22.6 and 23.2 dB); sequins 14.1 dB,
+    # the other fabrics 19.7-21.5 dB. The bounds keep about 2 dB of margin.
+    assert m["nerf.psnr"] > 16.0
+    assert m["nerf.relight_psnr"] > 16.0
+    assert m["nerf.ssim"] > 0.3
+    assert m["nerf.psnr_linear"] > m["nerf.psnr"]  # linear light flatters the dark garment
     log = json.loads((folder / "train_log.json").read_text())
     assert log["history"][-1]["step"] == 60
     assert all(np.isfinite(h["recon"]) for h in log["history"])  # (batch PSNR itself is too noisy to compare)
