@@ -47,6 +47,7 @@ from . import photometric as ps
 from .cameras import posed_cameras
 from .geometry import umeyama
 from .ground_truth import ground_truth_files
+from .raycast import MeshCaster, camera_rays
 
 ESTIMATORS = ("ls", "robust", "mesh", "fused")
 THRESHOLDS = (11.25, 22.5, 30.0)
@@ -122,80 +123,6 @@ def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:
     return unique
 
 
-def pixel_rays(cam: dict, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centre and unit world directions (H*W, 3) of the rays through every pixel centre
-    (OpenCV: pixel (i, j) at x = j, y = i), through the lens distortion."""
-    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
-    dist = np.array((list(cam.get("distortion") or []) + [0.0] * 5)[:max(5, len(cam.get("distortion") or []))], float)
-    jj, ii = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pts = np.stack([jj.ravel(), ii.ravel()], axis=1)[:, None, :]
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    und = cv2.undistortPoints(pts, K, dist, None, None, None, criteria)[:, 0, :]
-    d = np.concatenate([und, np.ones((len(und), 1))], axis=1)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    R = np.asarray(cam["R"], float)
-    t = np.asarray(cam["t"], float)
-    return -R.T @ t, d @ R
-
-
-class MeshCaster:
-    """Ray casting against a triangle mesh (open3d Embree): hits, smooth normals, shadows."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, smoothing: int = 0):
-        import open3d as o3d
-
-        self._o3d = o3d
-        self.vertices = np.asarray(vertices, float)
-        self.faces = np.asarray(faces, np.int64)
-        self.vertex_normals = ps.smooth_vertex_normals(ps.vertex_normals(self.vertices, self.faces), self.faces,
-                                                       smoothing)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
-                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
-        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
-        self.diagonal = float(np.linalg.norm(hi - lo))
-
-    @classmethod
-    def from_ply(cls, path, smoothing: int = 0) -> MeshCaster:
-        import open3d as o3d
-
-        mesh = o3d.io.read_triangle_mesh(str(path))
-        vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-        if len(faces) == 0:
-            raise StageInputError(f"{path}: the mesh has no triangles; re-run the mesh stage (--force mesh)")
-        return cls(vertices, faces, smoothing)
-
-    def cast(self, origin: np.ndarray, dirs: np.ndarray):
-        """Per ray: hit mask, 3D point and smooth normal turned towards the ray's origin."""
-        o3d = self._o3d
-        rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=1).astype(np.float32)
-        out = self.scene.cast_rays(o3d.core.Tensor(rays))
-        t = out["t_hit"].numpy().astype(np.float64)
-        hit = np.isfinite(t)
-        prim = out["primitive_ids"].numpy()[hit].astype(np.int64)
-        uv = out["primitive_uvs"].numpy()[hit].astype(np.float64)
-        points = origin[None, :] + t[hit, None] * dirs[hit]
-        normal = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv)
-        geom = ps.normalize(out["primitive_normals"].numpy()[hit].astype(np.float64))
-        facing = np.where(np.sum(geom * dirs[hit], axis=1) > 0, -1.0, 1.0)  # two-sided cloth
-        geom *= facing[:, None]
-        normal *= facing[:, None]
-        normal = np.where(np.sum(normal * geom, axis=1, keepdims=True) > 0, normal, geom)
-        return hit, points, normal, geom
-
-    def visible(self, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
-                offset: float) -> np.ndarray:
-        """(N, K): no part of the mesh lies between each point (lifted by `offset` along its
-        normal) and each light (distance `dist`, inf for distant lights)."""
-        o3d = self._o3d
-        n, k = dirs.shape[:2]
-        start = np.repeat(points + offset * normals, k, axis=0)
-        reach = np.where(np.isfinite(dist), np.maximum(dist - offset, 0.0), 10.0 * self.diagonal + 1e3).reshape(-1)
-        rays = np.concatenate([start, dirs.reshape(-1, 3) * reach[:, None]], axis=1).astype(np.float32)
-        blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(bool)
-        return ~blocked.reshape(n, k)
-
-
 def manifest_lights(capture, olat: list[tuple[int, str, np.ndarray]]) -> ps.LightSet:
     """The OLAT lights (stage frame) with intensity × the pattern's RGB weight."""
     positions, directions, intensities = [], [], []
@@ -252,8 +179,12 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
     pixel (for the light directions), no shadow test, no mesh prior, and the view direction as
     their mesh normal with mesh confidence 0."""
     h, w = mask.shape
-    origin, dirs = pixel_rays(cam, w, h)
-    hit, points_hit, normal_hit, geom_hit = caster.cast(origin, dirs)
+    origins, dirs = camera_rays({**cam, "width": w, "height": h})
+    origin = origins[0]
+    cast = caster.cast(origins, dirs)
+    hit = cast["hit"]
+    points_hit = origin[None, :] + cast["t"][hit, None] * dirs[hit]
+    normal_hit, geom_hit = cast["normal"][hit], cast["geom"][hit]
     fg = mask.copy()
     flat = np.flatnonzero(fg.reshape(-1))
     n_pix = len(flat)
@@ -345,7 +276,7 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
 
 class Normals(Stage):
     name = "normals"
-    version = "2"
+    version = "3"
     upstream = ("ingest", "sfm", "mesh")
     config_class = NormalsConfig
 

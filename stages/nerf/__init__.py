@@ -48,7 +48,8 @@ from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from ..ground_truth import ground_truth_files
-from .data import LightTable, MeshCaster, pattern_lights, pattern_matrix
+from ..raycast import MeshCaster
+from .data import LightTable, pattern_lights, pattern_matrix
 from .field import FieldSpec, GarmentField
 from .metrics import Lpips, flicker, mse, psnr, ssim, to_display
 from .train import TrainSettings, build_training_set, render_view, train
@@ -216,7 +217,7 @@ def swap_material(model: GarmentField, region: int | str, material: int | str) -
 
 class Nerf(Stage):
     name = "nerf"
-    version = "2"
+    version = "3"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}

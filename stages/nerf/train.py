@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .data import LightTable, MeshCaster, camera_rays
+from ..raycast import MeshCaster, camera_rays
+from .data import LightTable
 from .field import GarmentField, pattern_colours
 
 CHECKPOINT_FORMAT = 1

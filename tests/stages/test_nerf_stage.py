@@ -57,8 +57,9 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
 
 def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     from pipeline.manifest import load_manifest
-    from stages.nerf.data import LightTable, MeshCaster, pattern_lights, pattern_matrix
+    from stages.nerf.data import LightTable, pattern_lights, pattern_matrix
     from stages.nerf.train import TrainSettings, render_view
+    from stages.raycast import MeshCaster
 
     work, folder, _ = tiny_nerf
     model, extra = load_model(folder / "model.pt")
@@ -83,8 +84,9 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
 
 def _train_data(tiny_nerf, tiny_capture, cams=("cam00", "cam03")):
     from pipeline.manifest import load_manifest
-    from stages.nerf.data import LightTable, MeshCaster, pattern_lights, pattern_matrix
+    from stages.nerf.data import LightTable, pattern_lights, pattern_matrix
     from stages.nerf.train import build_training_set
+    from stages.raycast import MeshCaster
 
     work, _, _ = tiny_nerf
     capture = load_manifest(tiny_capture)

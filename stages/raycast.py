@@ -1,0 +1,131 @@
+"""Rays through a posed camera's pixels and ray casting against the reconstructed mesh (open3d
+Embree): the geometry that the normals and nerf stages both need. A library module, not a stage."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.errors import StageInputError
+
+from . import photometric as ps
+
+
+def camera_rays(cam: dict, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World ray origins and unit directions through pixel centres (flat indices, row-major;
+    default every pixel) of a camera in sfm's cameras.json format, through its lens distortion
+    (OpenCV: pixel (i, j) centre at x = j, y = i)."""
+    w, h = int(cam["width"]), int(cam["height"])
+    if pixels is None:
+        pixels = np.arange(w * h)
+    px = (pixels % w).astype(np.float64)
+    py = (pixels // w).astype(np.float64)
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
+    dist = np.asarray(cam.get("distortion") or [0.0] * 5, np.float64)
+    if np.any(dist != 0):
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+        und = cv2.undistortPoints(np.stack([px, py], axis=1)[:, None, :], K, dist, R=None, P=None,
+                                  criteria=criteria)[:, 0, :]
+    else:
+        und = np.stack([(px - K[0, 2]) / K[0, 0], (py - K[1, 2]) / K[1, 1]], axis=1)
+    d_cam = np.concatenate([und, np.ones((len(und), 1))], axis=1)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    R = np.asarray(cam["R"], np.float64)
+    centre = -R.T @ np.asarray(cam["t"], np.float64)
+    d_world = d_cam @ R
+    return np.broadcast_to(centre, d_world.shape).copy(), d_world
+
+
+class MeshCaster:
+    """A triangle mesh for primary and shadow rays: smooth (optionally smoothed) vertex normals,
+    face normals, bounding box."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, smoothing: int = 0):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        self.vertex_normals = ps.smooth_vertex_normals(ps.vertex_normals(self.vertices, self.faces), self.faces,
+                                                       smoothing)
+        v0, v1, v2 = (self.vertices[self.faces[:, k]] for k in range(3))
+        self.face_normals = ps.normalize(np.cross(v1 - v0, v2 - v0))
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                                 o3d.core.Tensor(self.faces.astype(np.uint32)))
+        self.bbox_min = self.vertices.min(axis=0)
+        self.bbox_max = self.vertices.max(axis=0)
+        self.diagonal = float(np.linalg.norm(self.bbox_max - self.bbox_min))
+
+    @classmethod
+    def from_ply(cls, path, smoothing: int = 0) -> MeshCaster:
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        if len(mesh.triangles) == 0:
+            raise StageInputError(f"{path}: the mesh has no triangles; re-run the mesh stage (--force mesh)")
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.triangles), smoothing)
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
+        """Per ray: `hit`, `t` (0 on a miss), and at hits the smooth `normal` and face normal
+        `geom`, both turned towards the ray's origin (two-sided cloth); zeros on a miss."""
+        o3d = self._o3d
+        rays = np.concatenate([np.broadcast_to(origins, dirs.shape), dirs], axis=1).astype(np.float32)
+        out = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t = out["t_hit"].numpy().astype(np.float64)
+        hit = np.isfinite(t)
+        normal = np.zeros_like(dirs, dtype=np.float64)
+        geom = np.zeros_like(dirs, dtype=np.float64)
+        if hit.any():
+            prim = out["primitive_ids"].numpy()[hit].astype(np.int64)
+            uv = out["primitive_uvs"].numpy()[hit].astype(np.float64)
+            n = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv)
+            g = self.face_normals[prim]
+            facing = np.where(np.sum(g * dirs[hit], axis=1) > 0, -1.0, 1.0)[:, None]
+            g, n = g * facing, n * facing
+            normal[hit] = np.where(np.sum(n * g, axis=1, keepdims=True) > 0, n, g)
+            geom[hit] = g
+        return {"hit": hit, "t": np.where(hit, t, 0.0), "normal": normal, "geom": geom}
+
+    def visible(self, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
+                offset: float) -> np.ndarray:
+        """(N, K): no part of the mesh lies between each point (lifted by `offset` along its
+        normal) and each light (direction `dirs` (N, K, 3), distance `dist` (N, K), inf for
+        distant lights)."""
+        o3d = self._o3d
+        n, k = dirs.shape[:2]
+        start = np.repeat(points + offset * normals, k, axis=0)
+        reach = np.where(np.isfinite(dist), np.maximum(dist - offset, 0.0), 10.0 * self.diagonal + 1e3).reshape(-1)
+        rays = np.concatenate([start, dirs.reshape(-1, 3) * reach[:, None]], axis=1).astype(np.float32)
+        blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(bool)
+        return ~blocked.reshape(n, k)
+
+    def visibility(self, points: np.ndarray, geom: np.ndarray, light_pos: np.ndarray, is_point: np.ndarray,
+                   offset: float, chunk: int = 2_000_000) -> np.ndarray:
+        """(N, L) float 1 where light l (a position, or a direction for a distant light) reaches
+        the point on the side its normal `geom` faces, else 0."""
+        n = len(points)
+        vis = np.zeros((n, len(light_pos)), np.float32)
+        for li, (pos, point_light) in enumerate(zip(light_pos, is_point)):
+            if point_light:
+                to = pos[None] - points
+                dist = np.linalg.norm(to, axis=1)
+                d = to / np.maximum(dist, 1e-12)[:, None]
+            else:
+                d = np.broadcast_to(pos / np.linalg.norm(pos), points.shape)
+                dist = np.full(n, np.inf)
+            front = np.sum(geom * d, axis=1) > 0
+            for s in range(0, n, chunk):
+                sl = slice(s, s + chunk)
+                seen = self.visible(points[sl], geom[sl], d[sl, None, :], dist[sl, None], offset)[:, 0]
+                vis[sl, li] = (front[sl] & seen).astype(np.float32)
+        return vis
+
+    def near_far(self, origins: np.ndarray, dirs: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """Entry and exit depths of rays through the mesh's bounding box grown by `margin`."""
+        lo, hi = self.bbox_min - margin, self.bbox_max + margin
+        inv = 1.0 / np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
+        t0, t1 = (lo - origins) * inv, (hi - origins) * inv
+        near = np.maximum(np.minimum(t0, t1).max(1), 0.0)
+        far = np.maximum(t0, t1).min(1)
+        return near, np.maximum(far, near + 1e-6)
