@@ -8,11 +8,11 @@ import math
 import pytest
 import torch
 
-from stages.nerf.encoding import FrequencyEncoding, HashGrid, sh_encode
-from stages.nerf.field import FieldSpec, GarmentField, pattern_colours
-from stages.nerf.render import composite, composite_weights, shell_samples, trunc_exp
-from stages.nerf.shading import brdf_cos, light_geometry, tangent_frame
-from stages.nerf.train import TrainSettings, forward_rays
+from stages.radiance.encoding import FrequencyEncoding, HashGrid, sh_encode
+from stages.radiance.field import FieldSpec, GarmentField, pattern_colours
+from stages.radiance.render import composite, composite_weights, shell_samples, trunc_exp
+from stages.radiance.shading import brdf_cos, light_geometry, tangent_frame
+from stages.radiance.train import TrainSettings, forward_rays
 
 
 def test_composite_matches_hand_computed_values():

@@ -57,8 +57,8 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
 
 def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     from pipeline.manifest import load_manifest
-    from stages.nerf.data import LightTable, pattern_lights, pattern_matrix
-    from stages.nerf.train import TrainSettings, render_view
+    from stages.radiance.data import LightTable, pattern_lights, pattern_matrix
+    from stages.radiance.train import TrainSettings, render_view
     from stages.raycast import MeshCaster
 
     work, folder, _ = tiny_nerf
@@ -84,8 +84,8 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
 
 def _train_data(tiny_nerf, tiny_capture, cams=("cam00", "cam03")):
     from pipeline.manifest import load_manifest
-    from stages.nerf.data import LightTable, pattern_lights, pattern_matrix
-    from stages.nerf.train import build_training_set
+    from stages.radiance.data import LightTable, pattern_lights, pattern_matrix
+    from stages.radiance.train import build_training_set
     from stages.raycast import MeshCaster
 
     work, _, _ = tiny_nerf
@@ -103,7 +103,7 @@ def _train_data(tiny_nerf, tiny_capture, cams=("cam00", "cam03")):
 
 
 def _model(caster, seed=0):
-    from stages.nerf.field import FieldSpec, GarmentField
+    from stages.radiance.field import FieldSpec, GarmentField
 
     torch.manual_seed(seed)
     spec = FieldSpec(bbox_min=caster.bbox_min.tolist(), bbox_max=caster.bbox_max.tolist(), n_materials=2, levels=4,
@@ -112,7 +112,7 @@ def _model(caster, seed=0):
 
 
 def test_training_is_deterministic_and_resumes_after_an_interruption(tiny_nerf, tiny_capture, tmp_path):
-    from stages.nerf.train import TrainSettings, train
+    from stages.radiance.train import TrainSettings, train
 
     data, caster = _train_data(tiny_nerf, tiny_capture)
     s = TrainSettings(steps=12, batch_rays=256, checkpoint_every=4)

@@ -47,17 +47,15 @@ from pipeline.config import config_to_dict, option, runtime_option
 from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
-from ..ground_truth import ground_truth_files
-from ..raycast import MeshCaster
-from .data import LightTable, pattern_lights, pattern_matrix
-from .field import FieldSpec, GarmentField
-from .metrics import Lpips, flicker, mse, psnr, ssim, to_display
-from .train import TrainSettings, build_training_set, render_view, train
+from .ground_truth import ground_truth_files
+from .radiance.data import LightTable, pattern_lights, pattern_matrix
+from .radiance.field import FieldSpec, GarmentField
+from .radiance.metrics import Lpips, flicker, mse, psnr, ssim, to_display
+from .radiance.model_io import load_model, save_model, swap_material
+from .radiance.train import TrainSettings, build_training_set, render_view, train
+from .raycast import MeshCaster
 
 __all__ = ["Nerf", "NerfConfig", "load_model", "save_model", "swap_material", "render_view", "GarmentField"]
-
-MODEL_FORMAT = 1
-
 
 @dataclass(frozen=True)
 class NerfConfig:
@@ -179,40 +177,6 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
                 out[i] = 0.3 * a[k] @ proj
                 k += 1
     return torch.from_numpy(out)
-
-
-def save_model(path: Path, model: GarmentField, extra: dict) -> None:
-    torch.save({"format": MODEL_FORMAT, "spec": json.dumps(model.spec.to_json()), "state": model.state_dict(),
-                "extra": json.dumps(extra)}, path)
-
-
-def load_model(path, device: str = "cpu") -> tuple[GarmentField, dict]:
-    """Rebuild a trained field from `model.pt` (the stage's `checkpoint` artifact).
-
-    Returns (model in eval mode, extra) where extra holds what rendering needs besides the
-    weights: `half_width` (sampling shell), `samples`, `mesh_guided`, `uniform_samples`,
-    `shadow_offset`, `bbox_margin` and the material ids in code order. Render a camera with
-    `render_view(model, cam, MeshCaster.from_ply(mesh), LightTable.from_capture(capture, ids),
-    weights, settings, ...)`. Only tensors and plain data are read (weights_only=True)."""
-    blob = torch.load(path, weights_only=True, map_location=device)
-    if blob.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path}: unknown model format {blob.get('format')!r}")
-    spec = FieldSpec(**json.loads(blob["spec"]))
-    model = GarmentField(spec)
-    model.load_state_dict(blob["state"])
-    model.to(device).eval()
-    return model, json.loads(blob["extra"])
-
-
-def swap_material(model: GarmentField, region: int | str, material: int | str) -> torch.Tensor:
-    """Codes (K, D) in which region `region`'s code is replaced by material `material`'s (ids or
-    indices): pass it as `code_override` to `render_view` to re-dress a region."""
-    names = model.spec.material_names
-    r = names.index(region) if isinstance(region, str) else region
-    m = names.index(material) if isinstance(material, str) else material
-    codes = model.codes.detach().clone()
-    codes[r] = model.codes.detach()[m]
-    return codes
 
 
 class Nerf(Stage):
