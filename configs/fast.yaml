@@ -17,3 +17,9 @@ nerf:
   levels: 8
   log2_table: 15
   max_resolution: 512
+# render: a short distillation and only the headline resolution (student every frame of the
+# 10 s timeline, the full model on 10 of them).
+render:
+  distill_steps: 500
+  resolutions: ["256x192"]
+  full_frames: 10

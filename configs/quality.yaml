@@ -13,3 +13,8 @@ nerf:
   log2_table: 18
   max_resolution: 2048
   samples: 6
+# render: a finer student texture, longer distillation, and a 1280x960 benchmark too.
+render:
+  texels_per_edge: 4
+  distill_steps: 4000
+  resolutions: ["256x192", "640x480", "1280x960"]

@@ -12,11 +12,13 @@ import click
 
 from . import __version__
 from .batch import read_catalogue
+from .bench import add_command as add_bench_command
 from .config import describe_fields, load_config_file, parse_set_overrides, resolve_config
 from .errors import InputError, PipelineError, StageFailed, UsageError
 from .fsutil import atomic_write_json
 from .manifest import load_manifest
 from .registry import Registry, default_registry
+from .render_cli import render as render_command
 from .runner import Console, Runner, default_work_dir, raise_for_failures, read_json
 
 RUN_OPTIONS_FILE = "run_options.json"
@@ -340,6 +342,12 @@ def config_command(state: AppState, preset, config_file, overrides) -> None:
             value = getattr(resolved[section], name)
             tag = "" if affects else "  [runtime: not in cache key]"
             click.echo(f"  {name}: {json.dumps(value, default=str)}    # {type_name}. {doc}{tag}")
+
+
+cli.add_command(render_command)
+
+
+add_bench_command(cli)
 
 
 def main(argv: list[str] | None = None, registry: Registry | None = None) -> int:

@@ -104,6 +104,7 @@ def _child_main(job: StageJob, conn, parent_pid: int) -> None:
     ctx = StageContext(name=job.stage.name, capture=job.capture, config=job.config, run_config=job.run_config,
                        out_dir=job.out_dir, upstream=job.upstream, log=log, log_path=job.log_path,
                        declared_inputs=job.declared_inputs, terminal=terminal, resume_dir=job.resume_dir)
+    _reset_peak_rss()
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     try:
@@ -120,7 +121,7 @@ def _child_main(job: StageJob, conn, parent_pid: int) -> None:
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
     outcome.seconds = time.perf_counter() - t0
     outcome.cpu_seconds = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
-    outcome.peak_rss_mb = usage1.ru_maxrss / 1024.0  # kilobytes on Linux
+    outcome.peak_rss_mb = _peak_rss_mb(usage1)
     sys.stdout.flush()
     sys.stderr.flush()
     try:
@@ -168,3 +169,24 @@ def run_stage_in_child(job: StageJob) -> StageOutcome:
             how = f"exited with code {code} without a result"
         return StageOutcome(ok=False, error=f"the stage process {how}")
     return outcome
+
+
+def _reset_peak_rss() -> None:
+    """Start the peak-memory count at the stage's own start: a spawned child inherits its parent's
+    `ru_maxrss` across fork + exec, so without this every stage's peak would include the CLI's."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # 5: reset the peak RSS (VmHWM) to the current RSS
+    except OSError:
+        pass
+
+
+def _peak_rss_mb(usage) -> float:
+    """The stage's peak resident memory (MB): VmHWM since `_reset_peak_rss`, else `ru_maxrss`."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return usage.ru_maxrss / 1024.0  # kilobytes on Linux
+

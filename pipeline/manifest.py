@@ -103,7 +103,7 @@ class Extrinsics(_Model):
         if (self.R is None) == (self.quaternion is None):
             raise ValueError("give exactly one of 'R' (3x3 rotation) and 'quaternion' (w x y z)")
         if self.quaternion is not None:
-            norm = math.sqrt(sum(q * q for q in self.quaternion))
+            norm = math.hypot(*self.quaternion)  # no overflow for huge components
             if norm < 1e-6:
                 raise ValueError(f"quaternion has norm {norm:.3g}; a rotation quaternion needs norm 1")
         else:
@@ -119,7 +119,7 @@ class Extrinsics(_Model):
         if self.R is not None:
             return [list(row) for row in self.R]
         w, x, y, z = self.quaternion
-        n = math.sqrt(w * w + x * x + y * y + z * z)
+        n = math.hypot(w, x, y, z)
         w, x, y, z = w / n, x / n, y / n, z / n
         return [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -44,6 +44,11 @@ from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 from stages.imaging import ImageDecodeError, decode_image, luminance, to_display_u8
 
 GT_CAMERAS = "cameras.json"
+EDGE_ON_MARKER_TILT_DEG = 65.0
+"""A photo whose markers are found but give no ChArUco corner is called edge-on (not a wrong board
+spec) when its markers look tilted by this much. Measured on rendered 7x5 boards (480x360 and
+960x720 cameras): OpenCV 5.1's marker check drops every corner from about 70-75 deg on, while
+below 65 deg the corners are found; the markers' estimate is within about 3 deg of the true tilt."""
 ASYMMETRY = 0.2
 """Largest mean difference between opposite points on the ring around a corner, as a fraction of
 the ring's contrast, for it to count as a chessboard X-junction."""
@@ -129,7 +134,7 @@ class View:
 
 class Calibrate(Stage):
     name = "calibrate"
-    version = "2"
+    version = "3"
     upstream = ()
     config_class = CalibrateConfig
 
@@ -336,8 +341,13 @@ def detect_view(view: View, lum: np.ndarray, board, detector, cfg: CalibrateConf
         view.reason = "no board found (no ArUco marker of the board's dictionary detected)"
         return
     if ids is None or len(ids) == 0:
-        view.reason = (f"{view.markers} markers but no ChArUco corner: the markers do not fit the board "
-                       "spec (board.squares_x/squares_y/legacy_pattern) or too few are visible")
+        tilt = marker_tilt_deg(marker_corners)
+        if tilt is not None and tilt >= EDGE_ON_MARKER_TILT_DEG:
+            view.reason = (f"the board is nearly edge-on (about {tilt:.0f} deg from facing the camera, judged from "
+                           f"its {view.markers} markers): OpenCV interpolates no ChArUco corner at such angles")
+        else:
+            view.reason = (f"{view.markers} markers but no ChArUco corner: the markers do not fit the board "
+                           "spec (board.squares_x/squares_y/legacy_pattern) or too few are visible")
         return
     points = corners.reshape(-1, 2).astype(np.float64)
     ids = ids.reshape(-1).astype(np.int32)
@@ -354,6 +364,23 @@ def detect_view(view: View, lum: np.ndarray, board, detector, cfg: CalibrateConf
         view.object_points = np.asarray(obj, np.float64).reshape(-1, 3)
         view.image_points = np.asarray(img, np.float64).reshape(-1, 2)
     view.reason = check_geometry(view, board, cfg)
+
+
+def marker_tilt_deg(marker_corners) -> float | None:
+    """The board's tilt (degrees from facing the camera) judged from its detected markers: the
+    singular-value ratio of the best affine map from a square onto each marker's quad is the
+    cosine of the tilt (weak perspective); the median over the markers, None without any."""
+    square = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+    tilts = []
+    for quad in marker_corners if marker_corners is not None else ():
+        q = np.asarray(quad, np.float64).reshape(-1, 2)
+        if q.shape != (4, 2) or not np.isfinite(q).all():
+            continue
+        A, *_ = np.linalg.lstsq(square, q - q.mean(axis=0), rcond=None)
+        sv = np.linalg.svd(A, compute_uv=False)
+        if sv[0] > 0:
+            tilts.append(math.degrees(math.acos(min(1.0, sv[1] / sv[0]))))
+    return float(np.median(tilts)) if tilts else None
 
 
 def refine_corners(lum: np.ndarray, points: np.ndarray, marker_corners: np.ndarray, blur: float,

@@ -26,8 +26,8 @@ Design (see `field.py` for the model and `train.py` for the loop):
 
 Evaluation (ground truth = the capture's own shots of the test cameras under test patterns,
 never trained on): `nerf.psnr`, `nerf.ssim` (linear, peak 1, over the ground-truth garment
-mask), `nerf.lpips` (only when an offline-weights LPIPS is installed; skipped with the reason
-otherwise), `nerf.relight_psnr` on the dynamic sequence, `nerf.flicker`, per-material PSNR
+mask), `nerf.lpips` (ST-LPIPS, the shift-tolerant AlexNet variant, weights from the
+stlpips-pytorch wheel, see `radiance/lpips.py`; skipped with the reason when not installed), `nerf.relight_psnr` on the dynamic sequence, `nerf.flicker`, per-material PSNR
 `nerf.psnr.KIND`, and the training curve (`train_log.json`).
 """
 
@@ -107,6 +107,10 @@ class NerfConfig:
     """Adam learning rate of the hash tables."""
     lr_final_ratio: float = option(0.1)
     """Learning rate at the last step relative to the first (exponential decay)."""
+    loss_space: Literal["srgb", "linear"] = option("srgb")
+    """Space of the reconstruction and texture losses: `srgb` compares sRGB-encoded colours (the
+    space the images are viewed and scored in: dark fabric gets its share of the error), `linear`
+    compares linear radiance (bright regions dominate)."""
     w_opacity: float = option(0.01)
     """Weight of the opacity term (accumulated opacity against the ingest mask, BCE)."""
     w_distortion: float = option(1e-3)
@@ -141,7 +145,7 @@ def _device(cfg) -> str:
 
 def settings_from_config(cfg: NerfConfig, device: str) -> TrainSettings:
     keys = ("steps", "batch_rays", "patch", "samples", "shell_rel", "mesh_guided", "uniform_samples", "lr", "lr_grid",
-            "lr_final_ratio", "w_opacity", "w_distortion", "w_texture", "w_normals", "w_temporal",
+            "lr_final_ratio", "loss_space", "w_opacity", "w_distortion", "w_texture", "w_normals", "w_temporal",
             "w_assign_entropy", "seed", "checkpoint_every", "mixed_precision")
     return TrainSettings(**{k: getattr(cfg, k) for k in keys}, device=device)
 
@@ -181,7 +185,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "3"
+    version = "4"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -402,7 +406,7 @@ class Nerf(Stage):
                     rec["ssim"] = ssim(pred_d, gt_d, mask)
                     ssims.append(rec["ssim"])
                     if lp.available:
-                        rec["lpips"] = lp(pred, gt)
+                        rec["lpips"] = lp(pred, gt, mask)
                         lpipss.append(rec["lpips"])
                     if material is not None:
                         for mid in np.unique(material[mask]):

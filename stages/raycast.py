@@ -66,26 +66,36 @@ class MeshCaster:
             raise StageInputError(f"{path}: the mesh has no triangles; re-run the mesh stage (--force mesh)")
         return cls(np.asarray(mesh.vertices), np.asarray(mesh.triangles), smoothing)
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
-        """Per ray: `hit`, `t` (0 on a miss), and at hits the smooth `normal` and face normal
-        `geom`, both turned towards the ray's origin (two-sided cloth); zeros on a miss."""
+    def cast_hits(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> dict:
+        """The rays that hit: `pix` (their indices), `t`, the hit triangle `prim` and its
+        barycentrics `uv`, the smooth `normal` and face normal `geom`, both turned towards the
+        ray's origin (two-sided cloth). `nthreads` of Embree (0: all)."""
         o3d = self._o3d
         rays = np.concatenate([np.broadcast_to(origins, dirs.shape), dirs], axis=1).astype(np.float32)
-        out = self.scene.cast_rays(o3d.core.Tensor(rays))
+        out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
         t = out["t_hit"].numpy().astype(np.float64)
-        hit = np.isfinite(t)
+        pix = np.nonzero(np.isfinite(t))[0]
+        prim = out["primitive_ids"].numpy()[pix].astype(np.int64)
+        uv = out["primitive_uvs"].numpy()[pix]
+        n = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv.astype(np.float64))
+        g = self.face_normals[prim]
+        facing = np.where(np.sum(g * dirs[pix], axis=1) > 0, -1.0, 1.0)[:, None]
+        g, n = g * facing, n * facing
+        normal = np.where(np.sum(n * g, axis=1, keepdims=True) > 0, n, g)
+        return {"pix": pix, "t": t[pix], "prim": prim, "uv": uv.astype(np.float32), "normal": normal, "geom": g}
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
+        """Per ray: `hit`, `t` (0 on a miss), and at hits the smooth `normal` and face normal
+        `geom` of `cast_hits`; zeros on a miss."""
+        h = self.cast_hits(origins, dirs)
+        hit = np.zeros(len(dirs), bool)
+        hit[h["pix"]] = True
+        t = np.zeros(len(dirs))
+        t[h["pix"]] = h["t"]
         normal = np.zeros_like(dirs, dtype=np.float64)
         geom = np.zeros_like(dirs, dtype=np.float64)
-        if hit.any():
-            prim = out["primitive_ids"].numpy()[hit].astype(np.int64)
-            uv = out["primitive_uvs"].numpy()[hit].astype(np.float64)
-            n = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv)
-            g = self.face_normals[prim]
-            facing = np.where(np.sum(g * dirs[hit], axis=1) > 0, -1.0, 1.0)[:, None]
-            g, n = g * facing, n * facing
-            normal[hit] = np.where(np.sum(n * g, axis=1, keepdims=True) > 0, n, g)
-            geom[hit] = g
-        return {"hit": hit, "t": np.where(hit, t, 0.0), "normal": normal, "geom": geom}
+        normal[h["pix"]], geom[h["pix"]] = h["normal"], h["geom"]
+        return {"hit": hit, "t": t, "normal": normal, "geom": geom}
 
     def visible(self, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
                 offset: float) -> np.ndarray:
@@ -101,24 +111,37 @@ class MeshCaster:
         return ~blocked.reshape(n, k)
 
     def visibility(self, points: np.ndarray, geom: np.ndarray, light_pos: np.ndarray, is_point: np.ndarray,
-                   offset: float, chunk: int = 2_000_000) -> np.ndarray:
+                   offset: float, chunk: int = 2_000_000, nthreads: int = 0) -> np.ndarray:
         """(N, L) float 1 where light l (a position, or a direction for a distant light) reaches
-        the point on the side its normal `geom` faces, else 0."""
-        n = len(points)
-        vis = np.zeros((n, len(light_pos)), np.float32)
-        for li, (pos, point_light) in enumerate(zip(light_pos, is_point)):
-            if point_light:
-                to = pos[None] - points
-                dist = np.linalg.norm(to, axis=1)
-                d = to / np.maximum(dist, 1e-12)[:, None]
-            else:
-                d = np.broadcast_to(pos / np.linalg.norm(pos), points.shape)
-                dist = np.full(n, np.inf)
-            front = np.sum(geom * d, axis=1) > 0
-            for s in range(0, n, chunk):
-                sl = slice(s, s + chunk)
-                seen = self.visible(points[sl], geom[sl], d[sl, None, :], dist[sl, None], offset)[:, 0]
-                vis[sl, li] = (front[sl] & seen).astype(np.float32)
+        the point on the side its normal `geom` faces, else 0. Shadow rays start `offset` off the
+        surface along `geom`; points facing away from a light cast none. Every light's rays go
+        to Embree in one call per `chunk` points."""
+        n, nl = len(points), len(light_pos)
+        is_point = np.asarray(is_point, bool)
+        light_pos = np.asarray(light_pos, np.float64)
+        vis = np.zeros((n, nl), np.float32)
+        per = max(1, chunk // max(nl, 1))
+        for a in range(0, n, per):
+            p, g = points[a:a + per], geom[a:a + per]
+            d = np.empty((len(p), nl, 3))
+            dist = np.empty((len(p), nl))
+            if is_point.any():
+                to = light_pos[is_point][None] - p[:, None]
+                dl = np.linalg.norm(to, axis=2)
+                d[:, is_point] = to / np.maximum(dl, 1e-12)[..., None]
+                dist[:, is_point] = dl
+            for li in np.nonzero(~is_point)[0]:
+                d[:, li] = light_pos[li] / np.linalg.norm(light_pos[li])
+                dist[:, li] = np.inf
+            r, li = np.nonzero(np.einsum("nc,nlc->nl", g, d) > 0)
+            if len(r):
+                start = p[r] + offset * g[r]
+                dd = dist[r, li]
+                reach = np.where(np.isfinite(dd), np.maximum(dd - offset, 0.0), 10.0 * self.diagonal + 1e3)
+                rays = np.concatenate([start, d[r, li] * reach[:, None]], axis=1).astype(np.float32)
+                blocked = self.scene.test_occlusions(self._o3d.core.Tensor(rays), tnear=0.0, tfar=1.0,
+                                                     nthreads=nthreads).numpy().astype(bool)
+                vis[a + r, li] = (~blocked).astype(np.float32)
         return vis
 
     def near_far(self, origins: np.ndarray, dirs: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:

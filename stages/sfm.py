@@ -95,7 +95,7 @@ def _intrinsics_from_colmap(camera, scale: float) -> dict:
 
 class Sfm(Stage):
     name = "sfm"
-    version = "2"
+    version = "3"
     upstream = ("ingest", "calibrate")
     config_class = SfmConfig
 
@@ -420,17 +420,8 @@ class Sfm(Stage):
             kind, metric = "stage", True
         else:
             ids = list(centres)
-            axes = np.array([registered[k].cam_from_world().rotation.matrix()[2] for k in ids])
-            origins = np.array([centres[k] for k in ids])
-            centre = closest_point_to_lines(origins, axes) if len(ids) >= 2 else origins.mean(axis=0)
-            up = -np.mean([registered[k].cam_from_world().rotation.matrix()[1] for k in ids], axis=0)
-            up /= np.linalg.norm(up)
-            x = origins[0] - centre
-            x -= x.dot(up) * up
-            x /= np.linalg.norm(x)
-            R = np.stack([x, np.cross(up, x), up])  # rows: new axes in old coordinates
-            s = 1.0 / max(np.mean(np.linalg.norm(origins - centre, axis=1)), 1e-12)
-            t = -s * R @ centre
+            rotations = np.array([registered[k].cam_from_world().rotation.matrix() for k in ids])
+            s, R, t = normalised_frame(np.array([centres[k] for k in ids]), rotations)
             description = ("upright (+z = mean camera up), centred where the optical axes meet, "
                            "unit = mean camera distance; not metric")
             kind, metric = "normalised", False
@@ -487,6 +478,41 @@ class Sfm(Stage):
                         "sfm.stage_rot_err_deg_median": float(np.median(raw_rot)),
                         "sfm.stage_scale_err": float(abs(1.0 / s - 1.0))})
         return out
+
+
+def normalised_frame(centres: np.ndarray, rotations: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t), X' = s R X + t, into the upright frame of a rig without a stage frame:
+    +z = the cameras' mean up (−R[1]), origin where the optical axes (R[2]) meet, x towards the
+    first camera's horizontal offset from there (towards the camera with the largest one when the
+    first sits at the centre or straight above or below it, e.g. an overhead camera), unit = mean
+    camera distance. Raises StageInputError when the rig fixes no such frame (every camera at one
+    centre, or ups that cancel)."""
+    centres = np.asarray(centres, np.float64)
+    rotations = np.asarray(rotations, np.float64)
+    centre = closest_point_to_lines(centres, rotations[:, 2]) if len(centres) >= 2 else centres.mean(axis=0)
+    spread = float(np.mean(np.linalg.norm(centres - centre, axis=1)))
+    up = -rotations[:, 1].mean(axis=0)
+    up_norm = float(np.linalg.norm(up))
+    if not (np.isfinite(spread) and spread > 1e-9 * max(1.0, float(np.abs(centres).max()))):
+        raise StageInputError("sfm: the registered cameras share one centre (no baseline), so the model has no "
+                              "scale or frame; photograph from several positions or give extrinsics")
+    if not (np.isfinite(up_norm) and up_norm > 1e-6):
+        raise StageInputError("sfm: the registered cameras' up directions cancel out, so no upright frame "
+                              "exists; give extrinsics for 3+ cameras or a posed board")
+    up /= up_norm
+    offsets = centres - centre
+    offsets -= np.outer(offsets @ up, up)
+    lengths = np.linalg.norm(offsets, axis=1)
+    # The first camera's direction unless it (nearly) sits on the vertical through the centre.
+    k = 0 if lengths[0] > 1e-6 * spread else int(np.argmax(lengths))
+    if lengths[k] > 1e-6 * spread:
+        x = offsets[k] / lengths[k]
+    else:  # every camera on the vertical line: any horizontal axis will do
+        x = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+        x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(up, x), up])  # rows: new axes in old coordinates
+    s = 1.0 / spread
+    return s, R, -s * R @ centre
 
 
 def _nerfstudio(cameras: dict) -> dict:

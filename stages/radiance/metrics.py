@@ -52,34 +52,40 @@ def to_display(linear: np.ndarray) -> np.ndarray:
 
 
 class Lpips:
-    """LPIPS when a package with offline weights is installed: `stlpips_pytorch` (shift-tolerant
-    LPIPS, AlexNet, weights in its wheel). `available` is False otherwise, with the reason."""
+    """ST-LPIPS (shift-tolerant AlexNet, `lpips.StLpips`) on sRGB-encoded images, cropped to the
+    garment's bounding box plus a margin (the dark stage around it adds only identical pixels).
+    `available` is False, with the reason, when the weights are not installed."""
 
     def __init__(self):
+        from .lpips import VARIANT, LpipsWeightsMissing, StLpips
+
         self.reason = ""
         self.model = None
         self.variant = ""
         try:
-            from stlpips_pytorch import stlpips  # type: ignore
-
-            self.model = stlpips.LPIPS(net="alex", variant="shift_tolerant")
-            self.variant = "ST-LPIPS AlexNet (stlpips-pytorch wheel weights)"
-        except Exception as exc:  # noqa: BLE001 - any import or weight problem means: no LPIPS
-            self.reason = (f"no LPIPS with offline weights is installed (stlpips-pytorch: {type(exc).__name__}); "
-                           "standard LPIPS downloads its backbone at run time, impossible here")
+            self.model = StLpips.pretrained()
+            self.variant = VARIANT
+        except (LpipsWeightsMissing, OSError, RuntimeError) as exc:
+            self.reason = f"no LPIPS weights: {exc}"
 
     @property
     def available(self) -> bool:
         return self.model is not None
 
-    def __call__(self, pred: np.ndarray, target: np.ndarray) -> float:
+    def __call__(self, pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None, margin: int = 16) -> float:
         import torch
 
+        if mask is not None and mask.any():
+            ys, xs = np.nonzero(mask)
+            y0, y1 = max(ys.min() - margin, 0), min(ys.max() + margin + 1, mask.shape[0])
+            x0, x1 = max(xs.min() - margin, 0), min(xs.max() + margin + 1, mask.shape[1])
+            pred, target = pred[y0:y1, x0:x1], target[y0:y1, x0:x1]
+
         def t(img):
-            return torch.from_numpy(to_display(img).astype(np.float32)).permute(2, 0, 1)[None] * 2 - 1
+            return torch.from_numpy(np.ascontiguousarray(to_display(img), dtype=np.float32)).permute(2, 0, 1)[None]
 
         with torch.no_grad():
-            return float(self.model(t(pred), t(target)).mean())
+            return float(self.model(t(pred), t(target))[0])
 
 
 def flicker(pred_frames: list, gt_frames: list, mask: np.ndarray) -> tuple[float, float]:

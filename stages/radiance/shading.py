@@ -49,7 +49,15 @@ def brdf_cos(albedo, f0, alpha_t, alpha_b, sheen, n, t, b, l, v):
 
 
 def brdf_cos_local(albedo, f0, alpha_t, alpha_b, sheen, ll, vl):
-    """`brdf_cos` with light (R, L, 3) and view (R, 1, 3) directions in the local frame (n, t, b)."""
+    """`brdf_cos` with light (R, L, 3) and view (R, 1, 3) directions in the local frame (n, t, b).
+
+    Always evaluated in float32, also under fp16 autocast: its clamps (1e-12 on cos²) are 0 in
+    float16 and its squared denominators overflow, which made NaN gradients under CUDA AMP."""
+    with torch.autocast(device_type=ll.device.type, enabled=False):
+        return _brdf_cos_local_fp32(*(x.float() for x in (albedo, f0, alpha_t, alpha_b, sheen, ll, vl)))
+
+
+def _brdf_cos_local_fp32(albedo, f0, alpha_t, alpha_b, sheen, ll, vl):
     albedo, f0, sheen = albedo[:, None], f0[:, None], sheen[:, None]
     at, ab = alpha_t[:, None], alpha_b[:, None]  # (R, 1, 1)
     n_l = ll[..., 0:1]

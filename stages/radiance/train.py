@@ -134,6 +134,7 @@ class TrainSettings:
     lr: float = 5e-3
     lr_grid: float = 2e-2
     lr_final_ratio: float = 0.1
+    loss_space: str = "srgb"
     w_opacity: float = 0.01
     w_distortion: float = 1e-3
     w_texture: float = 0.1
@@ -203,6 +204,15 @@ def forward_rays(model: GarmentField, rays: dict, vis: torch.Tensor, lights: dic
     return {"march": march, "surf": surf, "resp": resp, "colours": colours}
 
 
+def srgb_tone(x: torch.Tensor) -> torch.Tensor:
+    """The sRGB encoding, differentiable and safe everywhere: negative values clamp to 0, and above
+    1 it continues with its slope at 1 (0.4396) so that highlights still get a gradient."""
+    x = x.clamp(min=0.0)
+    curve = 1.055 * x.clamp(0.0031308, 1.0) ** (1 / 2.4) - 0.055
+    low = 12.92 * x
+    return torch.where(x <= 0.0031308, low, torch.where(x <= 1.0, curve, 1.0 + 0.4396 * (x - 1.0)))
+
+
 def training_step(model, data: TrainData, s: TrainSettings, gen, half_width: float, lights_t: dict, weights_t):
     dev = s.device
     p = max(1, s.patch)
@@ -216,6 +226,8 @@ def training_step(model, data: TrainData, s: TrainSettings, gen, half_width: flo
         out = forward_rays(model, rays, vis, lights_t, weights_t, s, half_width, True, gen)
     pred = out["colours"].float()
     target = data.targets[flat].to(dev).float()
+    if s.loss_space == "srgb":
+        pred, target = srgb_tone(pred), srgb_tone(target)
     valid = data.valid[flat].to(dev)
     vm = valid[..., None].float()
     mse = ((pred - target) ** 2 * vm).sum() / (vm.sum() * 3).clamp(min=1)

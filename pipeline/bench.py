@@ -1,0 +1,462 @@
+"""`pipeline bench`: time against error for named settings of every stage, and how time grows
+with the size of the capture.
+
+Every setting runs through the real CLI runner (`pipeline run --only STAGE+upstream --set ...`)
+in one work dir per capture size, so upstream stages are shared through the cache: sweeping the
+mesh settings runs ingest, calibrate and sfm once. Each point's wall time, CPU time and peak
+memory come from the stage's `_record.json` (the run that produced the folder: a cached point
+shows the time it took when it ran) and its error from the stage's metrics. Outputs in OUT:
+`bench.json`, `bench_pareto.png` (time against error per stage, Pareto front marked) and
+`bench_scaling.png` (each stage's time against the capture's size, with the fitted exponent).
+
+Scaling: the sizes (tiny/small/full) change cameras, lights and pixels together, so their effects
+cannot be separated; the fit is t = c · N^α with N = cameras × lights × pixels per image (the
+capture's linear size in samples), by least squares on log t over the sizes run (two or more).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from .errors import UsageError
+from .fsutil import atomic_write_json
+
+BENCH_FORMAT = 1
+BASE_PRESET = "fast"
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One named setting of one stage: a preset and `--set` overrides (over BASE_PRESET)."""
+
+    stage: str
+    name: str
+    overrides: tuple[str, ...] = ()
+    preset: str = BASE_PRESET
+
+
+@dataclass(frozen=True)
+class ErrorMetric:
+    metric: str
+    higher_is_better: bool = False
+    label: str = ""
+    complete: tuple[str, str] | None = None
+    """Two metrics that must be equal for the value to count (e.g. registered = images): a point
+    that fails is kept with `incomplete` set but is never on the Pareto front."""
+
+
+ERRORS: dict[str, ErrorMetric] = {
+    "ingest": ErrorMetric("ingest.mask_iou_mean", True, "mask IoU (mean)"),
+    "calibrate": ErrorMetric("calibrate.focal_rel_err", False, "focal error (worst camera)"),
+    "sfm": ErrorMetric("sfm.rot_err_deg_median", False, "rotation error, median (°)",
+                       ("sfm.registered", "sfm.images")),
+    "mesh": ErrorMetric("mesh.chamfer_rel", False, "Chamfer (fraction of diagonal)"),
+    "normals": ErrorMetric("normals.mae_deg", False, "fused normals MAE (°)"),
+    "nerf": ErrorMetric("nerf.psnr", True, "test PSNR (dB)"),
+    "render": ErrorMetric("render.psnr", True, "test PSNR (dB) of the model"),
+}
+"""The error metric of each stage in the time-against-error plots."""
+
+# nerf and render settings train on the fast preset with few steps: a bench point, not a result.
+NERF_BASE = ("nerf.steps=100", "nerf.samples=2")
+RENDER_BASE = NERF_BASE + ("render.distill_steps=150", "render.bench_seconds=2", "render.full_frames=5")
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("ingest", "default"),
+    Setting("calibrate", "default"),
+    Setting("calibrate", "k1k2", ("calibrate.distortion_model=k1k2",)),
+    Setting("calibrate", "no_refine", ("calibrate.refine_corners=false",)),
+    Setting("sfm", "default"),
+    Setting("sfm", "features_2048", ("sfm.max_features=2048",)),
+    Setting("sfm", "features_1024", ("sfm.max_features=1024",)),
+    Setting("sfm", "scale_0.5", ("sfm.max_image_size={half_size}",)),
+    Setting("mesh", "fast"),
+    Setting("mesh", "default", preset="default"),
+    Setting("mesh", "quality", preset="quality"),
+    Setting("mesh", "depth_0.5", ("mesh.depth_scale=0.5",)),
+    Setting("mesh", "voxel_0.012", ("mesh.voxel_rel=0.012",)),
+    Setting("normals", "default"),
+    Setting("normals", "iterations_2", ("normals.iterations=2",)),
+    Setting("normals", "no_shadow_rays", ("normals.shadow_rays=false",)),
+    Setting("nerf", "steps_100_s2", NERF_BASE),
+    Setting("nerf", "steps_100_s4", ("nerf.steps=100", "nerf.samples=4")),
+    Setting("nerf", "steps_250_s2", ("nerf.steps=250", "nerf.samples=2")),
+    Setting("nerf", "steps_250_s4", ("nerf.steps=250", "nerf.samples=4")),
+    Setting("render", "two_sizes", RENDER_BASE + ('render.resolutions=["128x96","256x192"]',)),
+)
+"""The full sweep (on the first size); the other sizes run each stage's first setting."""
+
+QUICK_SETTINGS: tuple[Setting, ...] = (
+    Setting("ingest", "default"),
+    Setting("calibrate", "default"),
+    Setting("sfm", "default"),
+    Setting("sfm", "features_1024", ("sfm.max_features=1024",)),
+    Setting("sfm", "scale_0.5", ("sfm.max_image_size={half_size}",)),
+)
+"""`--quick` (CI): the cheap stages on the tiny capture."""
+
+SUBSTEP_POINTS = {
+    "normals": [("estimator ls", "normals.ls.seconds", "normals.ls.mae_deg"),
+                ("estimator robust", ("normals.robust.seconds", "normals.shadow_rays.seconds"), "normals.robust.mae_deg")],
+}
+"""Points read from one run's sub-step metrics (the photometric-stereo estimators): time is the
+estimator's own seconds, so they form their own front."""
+
+
+def pareto_front(points: Sequence[tuple[float, float]], higher_is_better: bool = False) -> list[int]:
+    """Indices of the points (time, error) that no other point beats: another point dominates one
+    when it is no slower and no worse, and strictly better in one of the two. With
+    `higher_is_better` the second value is a score (PSNR). Sorted by time; points with a missing
+    (None/NaN) value are never on the front; exact duplicates are both kept."""
+    ok = [i for i, (t, e) in enumerate(points) if _finite(t) and _finite(e)]
+    sign = -1.0 if higher_is_better else 1.0
+    front = []
+    for i in ok:
+        ti, ei = points[i][0], sign * points[i][1]
+        dominated = False
+        for j in ok:
+            tj, ej = points[j][0], sign * points[j][1]
+            if tj <= ti and ej <= ei and (tj < ti or ej < ei):
+                dominated = True
+                break
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: (points[i][0], sign * points[i][1]))
+
+
+def fit_power_law(xs: Sequence[float], ys: Sequence[float]) -> tuple[float, float] | None:
+    """(alpha, c) of y = c · x^alpha by least squares on logs; None with fewer than 2 distinct x."""
+    pts = [(math.log(x), math.log(y)) for x, y in zip(xs, ys) if _finite(x) and _finite(y) and x > 0 and y > 0]
+    if len({p[0] for p in pts}) < 2:
+        return None
+    mx = sum(p[0] for p in pts) / len(pts)
+    my = sum(p[1] for p in pts) / len(pts)
+    sxx = sum((p[0] - mx) ** 2 for p in pts)
+    alpha = sum((p[0] - mx) * (p[1] - my) for p in pts) / sxx
+    return alpha, math.exp(my - alpha * mx)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass
+class Point:
+    size: str
+    stage: str
+    setting: str
+    overrides: list[str]
+    preset: str
+    status: str
+    """'ran', 'cached' or 'failed' (then `error`)."""
+    seconds: float | None = None
+    cpu_seconds: float | None = None
+    peak_rss_mb: float | None = None
+    metric: str = ""
+    value: float | None = None
+    kind: str = "stage"
+    """'stage' (the stage's run), 'substep' (an estimator inside it) or 'render' (a benchmark run:
+    seconds = median frame time, `frame_ms_p50` of render_bench.json)."""
+    key: str | None = None
+    error: str | None = None
+    incomplete: str | None = None
+    """Why the value does not count (e.g. only some cameras registered): never on the front."""
+    metrics: dict = field(default_factory=dict)
+
+
+def _capture_size(capture_dir: Path) -> dict:
+    from .manifest import load_manifest
+
+    m = load_manifest(capture_dir).manifest
+    width = max(c.width for c in m.cameras)
+    height = max(c.height for c in m.cameras)
+    return {"cameras": len(m.cameras), "lights": len(m.lights), "pixels": width * height, "width": width,
+            "height": height, "shots": len(m.shots),
+            "N": len(m.cameras) * max(1, len(m.lights)) * width * height}
+
+
+def _closure(registry, stage: str) -> list[str]:
+    need, todo = set(), [stage]
+    while todo:
+        s = todo.pop()
+        if s not in need:
+            need.add(s)
+            todo += list(registry.stages[s].upstream)
+    return [s for s in registry.order() if s in need]
+
+
+def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: dict, registry,
+                main: Callable, log: Callable[[str], None]) -> list[Point]:
+    """Run one setting through the CLI runner; its points (one, or several for render and the
+    photometric-stereo estimators)."""
+    overrides = [o.format(half_size=max(info["width"], info["height"]) // 2) for o in setting.overrides]
+    only = _closure(registry, setting.stage)
+    argv = ["run", str(capture), "--work", str(work), "--preset", setting.preset, "--only", ",".join(only),
+            "--json", "--set", "run.progress=false"]
+    for o in overrides:
+        argv += ["--set", o]
+    buf, err = io.StringIO(), io.StringIO()
+    started = time.perf_counter()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+        code = main(argv, registry=registry)
+    wall = time.perf_counter() - started
+    base = {"size": size, "stage": setting.stage, "setting": setting.name, "overrides": overrides,
+            "preset": setting.preset}
+    try:
+        report = json.loads(buf.getvalue())["stages"][setting.stage]
+    except (ValueError, KeyError):
+        report = {}
+    if code != 0 or report.get("status") not in ("ran", "cached"):
+        last = err.getvalue().strip().splitlines()
+        msg = report.get("error") or (last[-1] if last else f"exit {code}")
+        log(f"  {size} {setting.stage} {setting.name}: FAILED ({msg})")
+        return [Point(**base, status="failed", error=msg)]
+    record = json.loads((Path(report["dir"]) / "_record.json").read_text())
+    metrics = record.get("metrics", {})
+    em = ERRORS.get(setting.stage)
+    point = Point(**base, status=report["status"], seconds=record.get("seconds"),
+                  cpu_seconds=record.get("cpu_seconds"), peak_rss_mb=record.get("peak_rss_mb"),
+                  metric=em.metric if em else "", value=metrics.get(em.metric) if em else None,
+                  key=report.get("key"), metrics=metrics)
+    if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
+        a, b = em.complete
+        point.incomplete = f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    log(f"  {size} {setting.stage} {setting.name}: {report['status']} {point.seconds:.1f} s, "
+        f"{point.metric} = {point.value if point.value is None else f'{point.value:.4g}'} ({wall:.1f} s here)")
+    points = [point]
+    for label, t_key, e_key in SUBSTEP_POINTS.get(setting.stage, []):
+        keys = t_key if isinstance(t_key, tuple) else (t_key,)
+        secs = [metrics.get(k) for k in keys]
+        points.append(Point(**{**base, "setting": f"{setting.name}: {label}"}, status=report["status"],
+                            seconds=sum(secs) if all(_finite(s) for s in secs) else None, metric=e_key,
+                            value=metrics.get(e_key), kind="substep", key=report.get("key")))
+    if setting.stage == "render" and "bench" in record.get("artifacts", {}):
+        bench = json.loads((Path(report["dir"]) / record["artifacts"]["bench"]).read_text())
+        for r in bench.get("runs", []):
+            psnr = bench.get("student_psnr") if r.get("model") == "student" else bench.get("full_psnr")
+            p50 = r.get("frame_ms_p50", r.get("latency_ms_p50"))
+            points.append(Point(**{**base, "setting": f"{r['model']} {r['width']}x{r['height']} {r.get('camera', '')}"},
+                                status=report["status"], seconds=p50 / 1000.0 if _finite(p50) else None,
+                                peak_rss_mb=r.get("peak_mem_mb"), metric="render.psnr", value=psnr, kind="render",
+                                key=report.get("key"), metrics={"fps": r.get("fps"), "frames": r.get("frames")}))
+    return points
+
+
+def analyse(points: list[Point], sizes: dict[str, dict]) -> dict:
+    """Pareto fronts per (stage, kind) on the sweep size, and the scaling fit per stage."""
+    fronts = {}
+    groups: dict[tuple, list[int]] = {}
+    for i, p in enumerate(points):
+        if p.status != "failed" and not p.incomplete and not (p.stage == "render" and p.kind == "stage"):
+            groups.setdefault((p.size, p.stage, p.kind), []).append(i)
+    for (size, stage, kind), idx in groups.items():
+        em = ERRORS.get(stage, ErrorMetric(""))
+        hib = em.higher_is_better if kind != "substep" else False
+        front = pareto_front([(points[i].seconds, points[i].value) for i in idx], hib)
+        fronts[f"{size}/{stage}/{kind}"] = {"points": [points[i].setting for i in idx],
+                                           "front": [points[idx[k]].setting for k in front],
+                                           "higher_is_better": hib}
+    scaling = {}
+    stages = list(dict.fromkeys(p.stage for p in points))
+    for stage in stages:
+        rows = []
+        for size, info in sizes.items():
+            first = next((p for p in points if p.size == size and p.stage == stage and p.kind == "stage"
+                          and p.status != "failed"), None)
+            if first is not None and _finite(first.seconds):
+                rows.append({"size": size, "N": info["N"], "seconds": first.seconds, "setting": first.setting})
+        fit = fit_power_law([r["N"] for r in rows], [r["seconds"] for r in rows])
+        scaling[stage] = {"points": rows, "alpha": fit[0] if fit else None, "c": fit[1] if fit else None}
+    return {"fronts": fronts, "scaling": scaling,
+            "scaling_note": "t = c · N^alpha, N = cameras × lights × pixels per image, least squares on log t over "
+                            "the sizes run with each stage's first setting; the sizes change all three together"}
+
+
+def plot(result: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    points = [Point(**p) for p in result["points"]]
+    files = []
+    sweep = result["sweep_size"]
+    stages = [s for s in dict.fromkeys(p.stage for p in points if p.size == sweep)]
+    if stages:
+        cols = min(3, len(stages))
+        rows = math.ceil(len(stages) / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
+        for ax, stage in zip(axes.ravel(), stages):
+            for kind, marker in (("stage", "o"), ("substep", "s"), ("render", "^")):
+                sel = [p for p in points if p.size == sweep and p.stage == stage and p.kind == kind
+                       and p.status != "failed" and _finite(p.seconds) and _finite(p.value)]
+                if not sel or (stage == "render" and kind == "stage"):
+                    continue
+                front = set(result["analysis"]["fronts"].get(f"{sweep}/{stage}/{kind}", {}).get("front", []))
+                xs, ys = [p.seconds for p in sel], [p.value for p in sel]
+                label = {"stage": "settings", "substep": "estimators (own seconds)", "render": "frame time p50"}[kind]
+                ax.scatter(xs, ys, marker=marker, facecolors="none", edgecolors="tab:blue" if kind != "substep"
+                           else "tab:green", label=label)
+                fp = sorted([p for p in sel if p.setting in front], key=lambda p: p.seconds)
+                if fp:
+                    ax.plot([p.seconds for p in fp], [p.value for p in fp], "-", color="crimson", lw=1)
+                    ax.scatter([p.seconds for p in fp], [p.value for p in fp], marker=marker, color="crimson",
+                               zorder=3, label=f"Pareto front ({label})")
+                for p in sel:
+                    ax.annotate(p.setting.split(": ")[-1] + (" (incomplete)" if p.incomplete else ""), (p.seconds, p.value), fontsize=6, xytext=(3, 3),
+                                textcoords="offset points")
+            em = ERRORS.get(stage, ErrorMetric(""))
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # no crowded labels on a short range
+            ax.set_xlabel("seconds" + (" (frame time for render)" if stage == "render" else " (wall)"))
+            ax.set_ylabel(em.label or em.metric, fontsize=8)
+            ax.set_title(f"{stage} on {sweep} ({'higher' if em.higher_is_better else 'lower'} is better)", fontsize=9)
+            ax.legend(fontsize=6)
+            ax.grid(alpha=0.3)
+        for ax in axes.ravel()[len(stages):]:
+            ax.axis("off")
+        fig.tight_layout()
+        files.append(out / "bench_pareto.png")
+        fig.savefig(files[-1], dpi=90)
+        plt.close(fig)
+    scaling = result["analysis"]["scaling"]
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    drawn = False
+    for stage, s in scaling.items():
+        if len(s["points"]) < 1:
+            continue
+        xs, ys = [r["N"] for r in s["points"]], [r["seconds"] for r in s["points"]]
+        label = stage + (f": α = {s['alpha']:.2f}" if s["alpha"] is not None else "")
+        line = ax.plot(xs, ys, "o", label=label)[0]
+        if s["alpha"] is not None:
+            lo, hi = min(xs), max(xs)
+            grid = [lo * (hi / lo) ** (k / 20) for k in range(21)]
+            ax.plot(grid, [s["c"] * g ** s["alpha"] for g in grid], "-", color=line.get_color(), lw=1)
+        drawn = True
+    if drawn:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("N = cameras × lights × pixels per image")
+        ax.set_ylabel("stage wall time (s)")
+        ax.set_title("Scaling with capture size (" + ", ".join(result["sizes"]) + ")", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3, which="both")
+        fig.tight_layout()
+        files.append(out / "bench_scaling.png")
+        fig.savefig(files[-1], dpi=90)
+    plt.close(fig)
+    return files
+
+
+def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path], stages: list[str] | None,
+              seed: int, registry, main: Callable, log: Callable[[str], None]) -> dict:
+    """Generate (or reuse) a capture per size, run the settings, write bench.json and the plots."""
+    out.mkdir(parents=True, exist_ok=True)
+    settings = [s for s in (QUICK_SETTINGS if quick else SETTINGS) if s.stage in registry.stages]
+    if stages:
+        unknown = [s for s in stages if s not in registry.stages]
+        if unknown:
+            raise UsageError(f"--stages: unknown stage {unknown[0]!r}; stages: {', '.join(registry.order())}")
+        settings = [s for s in settings if s.stage in stages]
+    skipped = sorted({s.stage for s in (QUICK_SETTINGS if quick else SETTINGS)} - set(registry.stages))
+    points: list[Point] = []
+    infos = {}
+    started = time.perf_counter()
+    for k, size in enumerate(sizes):
+        capture = captures.get(size)
+        if capture is None:
+            capture = out / "captures" / size
+            if not (capture / "capture.yaml").is_file():
+                # in a child process: a spawned stage inherits its parent's peak RSS (Linux keeps
+                # ru_maxrss across fork + exec), so the bench process must stay small
+                log(f"generating the {size} capture in {capture}")
+                done = subprocess.run([sys.executable, "-m", "pipeline", "sample", str(capture), "--size", size,
+                                       "--seed", str(seed)], capture_output=True, text=True, check=False)
+                if done.returncode != 0:
+                    raise UsageError(f"pipeline sample {capture} --size {size} failed: "
+                                     f"{(done.stderr.strip().splitlines() or ['?'])[-1]}")
+        infos[size] = _capture_size(capture)
+        work = out / "work" / size
+        todo = settings if k == 0 else list({s.stage: s for s in reversed(settings)}.values())[::-1]
+        log(f"{size}: {len(todo)} settings ({infos[size]['cameras']} cameras, {infos[size]['lights']} lights, "
+            f"{infos[size]['width']}×{infos[size]['height']})")
+        for setting in todo:
+            points += run_setting(capture, work, setting, size, infos[size], registry, main, log)
+    result = {"format": BENCH_FORMAT, "quick": quick, "sizes": sizes, "sweep_size": sizes[0], "seed": seed,
+              "base_preset": BASE_PRESET, "captures": infos, "seconds": round(time.perf_counter() - started, 2),
+              "errors": {k: asdict(v) for k, v in ERRORS.items()},
+              "stages_not_installed": skipped,
+              "points": [asdict(p) for p in points]}
+    result["analysis"] = analyse(points, infos)
+    result["figures"] = [p.name for p in plot(result, out)]
+    atomic_write_json(out / "bench.json", result)
+    return result
+
+
+def summary_table(result: dict) -> str:
+    """A Markdown table of the sweep: stage, setting, time, CPU, memory, error, on the front."""
+    fronts = result["analysis"]["fronts"]
+    lines = ["| size | stage | setting | wall s | CPU s | peak MB | error metric | value | Pareto |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for p in result["points"]:
+        front = fronts.get(f"{p['size']}/{p['stage']}/{p['kind']}", {}).get("front", [])
+
+        def f(v, spec):
+            return format(v, spec) if _finite(v) else "–"
+
+        lines.append(f"| {p['size']} | {p['stage']} | {p['setting']} | {f(p['seconds'], '.2f')} | "
+                     f"{f(p['cpu_seconds'], '.1f')} | {f(p['peak_rss_mb'], '.0f')} | {p['metric']} | "
+                     f"{f(p['value'], '.4g') if p['status'] != 'failed' else 'failed'} | "
+                     f"{'yes' if p['setting'] in front else ('incomplete' if p.get('incomplete') else '')} |")
+    return "\n".join(lines)
+
+
+def add_command(cli) -> None:
+    """Register `pipeline bench` on the click group."""
+    import click
+
+    @cli.command("bench")
+    @click.option("--quick", is_flag=True, help="CI form: the cheap stages (ingest, calibrate, sfm) on tiny.")
+    @click.option("--out", "out", type=click.Path(path_type=Path), default=Path("bench-out"), show_default=True,
+                  help="Output folder: bench.json, plots, generated captures and work dirs.")
+    @click.option("--sizes", default=None, help="Comma-separated capture sizes (tiny,small,full); default tiny.")
+    @click.option("--capture", "capture_opts", multiple=True, metavar="SIZE=DIR",
+                  help="Use this existing capture for SIZE instead of generating one (repeatable).")
+    @click.option("--stages", "stages", default=None, metavar="STAGE,...", help="Only these stages' settings.")
+    @click.option("--seed", type=int, default=0, show_default=True, help="Seed of generated captures.")
+    @click.pass_obj
+    def bench(state, quick, out, sizes, capture_opts, stages, seed) -> None:
+        """Time against error for named settings of every stage, and scaling with capture size."""
+        from .cli import main
+
+        size_list = [s.strip() for s in (sizes or "tiny").split(",") if s.strip()]
+        for s in size_list:
+            if s not in ("tiny", "small", "full"):
+                raise UsageError(f"--sizes: unknown size {s!r}; sizes: tiny, small, full")
+        captures = {}
+        for item in capture_opts:
+            size, sep, path = item.partition("=")
+            if not sep or size not in ("tiny", "small", "full"):
+                raise UsageError(f"--capture {item!r}: expected SIZE=DIR with SIZE tiny, small or full")
+            if not (Path(path) / "capture.yaml").is_file():
+                raise UsageError(f"--capture {item!r}: {path}/capture.yaml not found")
+            captures[size] = Path(path)
+        registry = state.get_registry()
+        stage_list = [s.strip() for s in stages.split(",") if s.strip()] if stages else None
+        result = run_bench(out, size_list, quick, captures, stage_list, seed, registry, main,
+                           lambda m: click.echo(m, err=True))
+        click.echo(summary_table(result))
+        for stage, s in result["analysis"]["scaling"].items():
+            if s["alpha"] is not None:
+                click.echo(f"scaling {stage}: t ∝ N^{s['alpha']:.2f}")
+        click.echo(f"wrote {out / 'bench.json'} and {', '.join(result['figures'])} in {result['seconds']:.0f} s")

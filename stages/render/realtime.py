@@ -1,0 +1,364 @@
+"""The real-time renderer: T_frame = max(T_geometry, T_neural).
+
+- Geometry pass (numpy + open3d's Embree, in a worker thread): rays of the frame's camera
+  (camera-space directions cached per intrinsics, rotated per pose), one ray cast against the
+  mesh (hit depth, triangle, barycentrics, smooth normal), shadow rays to every light that is on.
+  Cached while the camera holds still: the hits, and each light's visibility while that light
+  does not move.
+- Neural pass (torch, the calling thread; CUDA with fp16 autocast when present): the field only
+  at the few shell samples around each hit (full model, early ray termination) or the student
+  at the hit itself, all rays of a frame in one batch; the frozen heads give BRDF parameters
+  and per-light responses; a frame is the weighted sum of the responses of the lights that are
+  on (light transport is linear). Cached while the camera holds still: the surface state (the
+  field's features) and every light's response while that light does not move, so animating
+  intensities and colours costs one weighted sum; only moving lights are re-shaded.
+- Overlap: the geometry pass of frame t+1 runs while the neural pass of frame t does (open3d
+  and numpy release the GIL); torch uses `neural_threads` intra-op threads meanwhile.
+- Progressive refinement (`mode="progressive"`): the student renders while the view moves;
+  once it holds still, each frame replaces the student's features of the next `refine_rays`
+  pixels by the full field's (and re-shades those pixels), until the whole frame is the full
+  model's.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..raycast import MeshCaster, camera_rays
+from .timeline import FrameLights
+
+MODES = ("full", "student", "progressive")
+
+
+def pick_device(name: str) -> str:
+    if name == "cuda" or (name == "auto" and torch.cuda.is_available()):
+        return "cuda"
+    return "cpu"
+
+
+def _light_key(lid: str, pos: np.ndarray) -> tuple:
+    return (lid, *np.round(np.asarray(pos, np.float64), 9).tolist())
+
+
+@dataclass
+class Geometry:
+    pose_key: tuple
+    width: int
+    height: int
+    pix: np.ndarray
+    rays: dict
+    """CPU tensors per hit ray: origins, dirs, t_hit, normals, prim, uv (and near, far)."""
+    vis: dict
+    """light key → (R,) float32 tensor of shadow-ray visibility."""
+    seconds: float = 0.0
+    started: float = 0.0
+    cpu_seconds: float = 0.0
+
+
+def cast_hits(caster: MeshCaster, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> dict:
+    """`MeshCaster.cast_hits` (hit triangle and barycentrics for the student's texture)."""
+    return caster.cast_hits(origins, dirs, nthreads)
+
+
+def shadow_visibility(caster: MeshCaster, points: np.ndarray, geom: np.ndarray, light_pos: np.ndarray,
+                      is_point: np.ndarray, offset: float, nthreads: int = 0) -> np.ndarray:
+    """`MeshCaster.visibility`: every light's shadow rays in one Embree call."""
+    return caster.visibility(points, geom, light_pos, is_point, offset, nthreads=nthreads)
+
+
+class GeometryPass:
+    def __init__(self, caster: MeshCaster, shadow_offset: float, bbox_margin: float, need_near_far: bool,
+                 nthreads: int = 0):
+        self.caster = caster
+        self.nthreads = nthreads
+        self.shadow_offset = shadow_offset
+        self.bbox_margin = bbox_margin
+        self.need_near_far = need_near_far
+        self._dirs: dict = {}
+        self._pose = None
+        self._hits = None
+        self._vis: dict = {}
+
+    def _candidates(self, cam: dict, R: np.ndarray, centre: np.ndarray) -> np.ndarray | None:
+        """Pixels inside the image rectangle of the mesh's bounding box (a pinhole camera with
+        the box in front), or None: every pixel. Rays outside it cannot hit the mesh."""
+        if any(float(v) != 0.0 for v in (cam.get("distortion") or [])):
+            return None
+        lo, hi = self.caster.bbox_min, self.caster.bbox_max
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        pc = (corners - centre) @ R.T
+        if np.any(pc[:, 2] <= 1e-6):
+            return None
+        u = cam["fx"] * pc[:, 0] / pc[:, 2] + cam["cx"]
+        v = cam["fy"] * pc[:, 1] / pc[:, 2] + cam["cy"]
+        w, h = int(cam["width"]), int(cam["height"])
+        x0, x1 = max(0, int(np.floor(u.min())) - 1), min(w - 1, int(np.ceil(u.max())) + 1)
+        y0, y1 = max(0, int(np.floor(v.min())) - 1), min(h - 1, int(np.ceil(v.max())) + 1)
+        if x0 > x1 or y0 > y1:
+            return np.zeros(0, np.int64)
+        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        return (ys * w + xs).reshape(-1)
+
+    def _camera_dirs(self, cam: dict) -> np.ndarray:
+        key = tuple(float(cam[k]) for k in ("width", "height", "fx", "fy", "cx", "cy")) + \
+            tuple(float(v) for v in (cam.get("distortion") or []))
+        if key not in self._dirs:
+            ident = dict(cam, R=np.eye(3).tolist(), t=[0.0, 0.0, 0.0])
+            self._dirs = {key: camera_rays(ident)[1]}
+        return self._dirs[key]
+
+    def run(self, cam: dict, pose_key: tuple, frame: FrameLights) -> Geometry:
+        t0 = time.perf_counter()
+        c0 = time.thread_time()
+        if pose_key != self._pose:
+            R = np.asarray(cam["R"], np.float64)
+            centre = -R.T @ np.asarray(cam["t"], np.float64)
+            cand = self._candidates(cam, R, centre)
+            dirs = self._camera_dirs(cam)
+            dirs = (dirs if cand is None else dirs[cand]) @ R
+            hits = cast_hits(self.caster, centre[None], dirs, self.nthreads)
+            d = dirs[hits["pix"]]
+            if cand is not None:
+                hits["pix"] = cand[hits["pix"]]
+            o = np.broadcast_to(centre, d.shape)
+            hits["points"] = o + hits["t"][:, None] * d
+            rays = {"origins": torch.from_numpy(np.ascontiguousarray(o, np.float32)),
+                    "dirs": torch.from_numpy(d.astype(np.float32)),
+                    "t_hit": torch.from_numpy(hits["t"].astype(np.float32)),
+                    "normals": torch.from_numpy(hits["normal"].astype(np.float32)),
+                    "prim": torch.from_numpy(hits["prim"]), "uv": torch.from_numpy(hits["uv"])}
+            if self.need_near_far:
+                near, far = self.caster.near_far(o, d, self.bbox_margin)
+                rays["near"], rays["far"] = torch.from_numpy(near.astype(np.float32)), torch.from_numpy(far.astype(np.float32))
+            hits["rays"] = rays
+            self._pose, self._hits, self._vis = pose_key, hits, {}
+        hits = self._hits
+        vis = {}
+        lights = frame.lights
+        todo = []
+        for k, lid in enumerate(lights.ids):
+            if not np.any(frame.weights[k] > 0):
+                continue
+            key = _light_key(lid, lights.pos[k])
+            if key in self._vis:
+                vis[key] = self._vis[key]
+            else:
+                todo.append((k, key))
+        if todo and len(hits["pix"]):
+            idx = [k for k, _ in todo]
+            v = shadow_visibility(self.caster, hits["points"], hits["geom"], lights.pos[idx], lights.is_point[idx],
+                                  self.shadow_offset, self.nthreads)
+            for col, (_, key) in enumerate(todo):
+                vis[key] = torch.from_numpy(np.ascontiguousarray(v[:, col]))
+        elif todo:
+            for _, key in todo:
+                vis[key] = torch.zeros(0)
+        self._vis = vis  # lights that moved or went off are forgotten
+        w, h = int(cam["width"]), int(cam["height"])
+        return Geometry(pose_key, w, h, hits["pix"], hits["rays"], vis, time.perf_counter() - t0, t0,
+                        time.thread_time() - c0)
+
+
+@dataclass
+class _State:
+    pose_key: tuple
+    rays: dict
+    march: dict
+    surf: dict
+    refined: int = 0
+    responses: dict = field(default_factory=dict)
+    refine_slice: slice | None = None
+
+
+class NeuralPass:
+    def __init__(self, model, extra: dict, student=None, device: str = "cpu", mixed_precision: bool = True,
+                 mode: str = "full", refine_rays: int = 8192, early_stop: float = 1e-4):
+        if mode not in MODES:
+            raise ValueError(f"mode {mode!r} is not one of {MODES}")
+        if mode != "full" and student is None:
+            raise ValueError(f"mode {mode!r} needs a student")
+        self.model, self.extra, self.student = model, extra, student
+        self.device, self.mode, self.refine_rays, self.early_stop = device, mode, refine_rays, early_stop
+        self.amp = device.startswith("cuda") and mixed_precision
+        self.samples = extra["samples"] if extra.get("mesh_guided", True) else extra["uniform_samples"]
+        self._state: _State | None = None
+
+    def _autocast(self):
+        return torch.autocast(device_type="cuda", dtype=torch.float16, enabled=self.amp)
+
+    def _full_march(self, rays: dict) -> dict:
+        return self.model.march(rays, self.samples, self.extra["half_width"], False,
+                                self.extra.get("mesh_guided", True), None, self.early_stop)
+
+    def _surface(self, rays: dict, use_student: bool) -> tuple[dict, dict]:
+        march = self.student.march(rays) if use_student else self._full_march(rays)
+        march = {k: v for k, v in march.items() if k in ("acc", "h", "depth")}
+        return march, self.model.surface(rays, march)
+
+    def _shade(self, state: _State, lights: dict, vis: torch.Tensor, sl=slice(None)) -> torch.Tensor:
+        rays = {k: v[sl] for k, v in state.rays.items()}
+        march = {k: v[sl] for k, v in state.march.items()}
+        surf = {k: v[sl] for k, v in state.surf.items()}
+        return self.model.responses(rays, march, surf, lights, vis[sl])["total"].float()
+
+    def _refine(self, state: _State) -> None:
+        n = state.rays["t_hit"].shape[0]
+        a, b = state.refined, min(n, state.refined + self.refine_rays)
+        if a >= b:
+            return
+        sl = slice(a, b)
+        rays = {k: v[sl] for k, v in state.rays.items()}
+        march, surf = self._surface(rays, use_student=False)
+        for k, v in march.items():
+            state.march[k][sl] = v.to(state.march[k].dtype)
+        for k, v in surf.items():
+            state.surf[k][sl] = v.to(state.surf[k].dtype)
+        state.refined = b
+        state.refine_slice = sl  # the cached responses of these rows are recomputed below
+
+    def run(self, geo: Geometry, frame: FrameLights) -> tuple[torch.Tensor, dict]:
+        """Linear image (H, W, 3) float32 on the device, and what was done."""
+        dev = self.device
+        info = {"refined": None}
+        with torch.no_grad(), self._autocast():
+            state = self._state
+            if state is None or state.pose_key != geo.pose_key:
+                rays = {k: v.to(dev, non_blocking=True) for k, v in geo.rays.items()}
+                march, surf = self._surface(rays, use_student=self.mode != "full")
+                state = self._state = _State(geo.pose_key, rays, march, surf)
+            elif self.mode == "progressive":
+                self._refine(state)
+            n = state.rays["t_hit"].shape[0]
+            sl = state.refine_slice
+            lights, weights = frame.lights, frame.weights
+            on = [k for k in range(len(lights.ids)) if np.any(weights[k] > 0)]
+            keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+            todo = [i for i, key in enumerate(keys) if key not in state.responses]
+            if n:
+                lt = lights.torch(dev)
+                if todo:
+                    idx = [on[i] for i in todo]
+                    sub = {k: v[idx] for k, v in lt.items()}
+                    vis = torch.stack([geo.vis[keys[i]] for i in todo], 1).to(dev)
+                    resp = self._shade(state, sub, vis)
+                    for col, i in enumerate(todo):
+                        state.responses[keys[i]] = resp[:, col]
+                if sl is not None:
+                    stale = [i for i in range(len(keys)) if i not in todo]
+                    if stale:
+                        idx = [on[i] for i in stale]
+                        sub = {k: v[idx] for k, v in lt.items()}
+                        vis = torch.stack([geo.vis[keys[i]] for i in stale], 1).to(dev)
+                        resp = self._shade(state, sub, vis, sl)
+                        for col, i in enumerate(stale):
+                            state.responses[keys[i]][sl] = resp[:, col]
+                state.refine_slice = None
+                state.responses = {key: state.responses[key] for key in keys}
+                if self.model.spec.use_lighting:
+                    colour = torch.zeros(n, 3, device=dev)
+                    w = torch.from_numpy(weights).to(dev)
+                    for k, key in zip(on, keys):
+                        colour += w[k] * state.responses[key]
+                else:
+                    colour = self.model.unlit_colour(state.rays, state.march, state.surf).float()
+            image = torch.zeros(geo.height * geo.width, 3, device=dev)
+            if n:
+                image[torch.from_numpy(geo.pix).to(dev)] = colour
+            if self.mode == "progressive":
+                info["refined"] = state.refined / max(n, 1)
+        return image.reshape(geo.height, geo.width, 3), info
+
+
+def to_srgb8(image: torch.Tensor) -> np.ndarray:
+    """Linear float image → 8-bit sRGB (H, W, 3) on the host (what a viewer displays)."""
+    x = image.clamp(0, 1)
+    x = torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055)
+    return (x * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+@dataclass
+class FrameRecord:
+    index: int
+    time: float
+    frame_ms: float
+    """Since the previous frame was ready (the first: since the run started)."""
+    latency_ms: float
+    """From the start of the frame's geometry pass to its image being ready."""
+    geometry_ms: float
+    neural_ms: float
+    refined: float | None = None
+    geometry_cpu_ms: float = 0.0
+    """CPU time of the geometry pass's thread (Embree single-threaded in it)."""
+    neural_cpu_ms: float = 0.0
+    """CPU time of the calling thread for the neural pass (torch with `neural_threads` = 1)."""
+
+
+class Renderer:
+    """Renders frames of (camera path, lighting timeline) through the two passes."""
+
+    def __init__(self, model, extra: dict, caster: MeshCaster, intensities: dict, student=None, device: str = "cpu",
+                 mode: str = "full", mixed_precision: bool = True, overlap: bool = True, refine_rays: int = 8192,
+                 neural_threads: int = 1):
+        self.geometry = GeometryPass(caster, extra["shadow_offset"], extra["bbox_margin"],
+                                     not extra.get("mesh_guided", True), nthreads=1 if overlap else 0)
+        self.neural = NeuralPass(model, extra, student, device, mixed_precision, mode, refine_rays)
+        self.intensities = intensities
+        self.overlap = overlap
+        self.neural_threads = neural_threads
+        self.device = device
+
+    def render(self, path, timeline, times, on_frame=None, display: bool = True) -> list[FrameRecord]:
+        """Render the frames at `times`; `on_frame(index, image)` gets each frame (8-bit sRGB when
+        `display`, else the linear float tensor) as soon as it is ready."""
+        old_threads = torch.get_num_threads()
+        if self.neural_threads > 0:
+            torch.set_num_threads(self.neural_threads)
+        records: list[FrameRecord] = []
+
+        def geometry(i):
+            t = float(times[i])
+            return self.geometry.run(path.at(t), path.pose_key(t), timeline.at(t, self.intensities))
+
+        pool = ThreadPoolExecutor(max_workers=1) if self.overlap else None
+        try:
+            last = time.perf_counter()
+            pending = pool.submit(geometry, 0) if pool else None
+            for i in range(len(times)):
+                geo = pending.result() if pool else geometry(i)
+                if pool and i + 1 < len(times):
+                    pending = pool.submit(geometry, i + 1)
+                t_n = time.perf_counter()
+                c_n = time.thread_time()
+                frame = timeline.at(float(times[i]), self.intensities)
+                image, info = self.neural.run(geo, frame)
+                out = to_srgb8(image) if display else image
+                if self.device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                now = time.perf_counter()
+                records.append(FrameRecord(i, float(times[i]), 1000 * (now - last), 1000 * (now - geo.started),
+                                           1000 * geo.seconds, 1000 * (now - t_n), info["refined"],
+                                           1000 * geo.cpu_seconds, 1000 * (time.thread_time() - c_n)))
+                last = now
+                if on_frame is not None:
+                    on_frame(i, out)
+                    last = time.perf_counter()  # writing files is not part of the frame time
+        finally:
+            if pool:
+                pool.shutdown(wait=True)
+            torch.set_num_threads(old_threads)
+        return records
+
+
+def summarise(records: list[FrameRecord]) -> dict:
+    ms = np.array([r.frame_ms for r in records], np.float64)
+    lat = np.array([r.latency_ms for r in records], np.float64)
+    total = ms.sum() / 1000.0
+    return {"frames": len(records), "fps": len(records) / total if total > 0 else float("nan"),
+            "frame_ms": [round(float(v), 3) for v in ms], "latency_ms": [round(float(v), 3) for v in lat],
+            "latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p95": float(np.percentile(lat, 95)),
+            "frame_ms_p50": float(np.percentile(ms, 50)), "frame_ms_p95": float(np.percentile(ms, 95))}

@@ -1,0 +1,220 @@
+"""The distilled student: a small network that reproduces the full field's output at a fraction
+of its cost.
+
+The full field evaluates a 8-12 level hash grid and a density MLP at 2-4 samples per ray and
+composites their features h̄; then its heads turn h̄ into BRDF parameters and per-light
+responses. The garment is static, so the student replaces everything before the heads by a
+feature texture on the mesh itself and a small MLP:
+
+- texture: "mesh colours" (Yuksel et al. 2010): every triangle carries a regular lattice of
+  `n` segments per edge; lattice points on shared vertices and edges are shared, so the
+  texture is continuous across triangles. A ray cast gives the triangle and barycentric
+  coordinates of the hit; the feature is the barycentric blend of the 3 lattice points of the
+  sub-triangle it falls in (3 gathers per ray, no hashing, one sample per ray);
+- MLP: features (C) → hidden → h̄ (G), opacity, depth offset in the sampling shell;
+- the full model's own heads (material assignment, appearance, shading, indirect term) then
+  run on the student's h̄: they are frozen and shared, so any light position, colour or
+  pattern renders as with the full model, and progressive refinement can swap the student's h̄
+  for the full field's pixel by pixel.
+
+Distillation: rays of the training cameras (ray cast at `scale` of their resolution), targets
+from the full field (h̄, opacity, depth, and the per-light responses under the training
+lights); loss = feature MSE (normalised by the targets' variance) + opacity and depth MSE +
+`w_output` · MSE of √response (a perceptual-ish compression of linear light).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+STUDENT_FORMAT = 1
+
+
+class MeshTexture:
+    """Lattice texel ids per triangle for `n` segments per edge, and the barycentric lookup."""
+
+    def __init__(self, faces: np.ndarray, n_vertices: int, n: int):
+        faces = np.asarray(faces, np.int64)
+        self.n = n = max(1, int(n))
+        nf = len(faces)
+        lattice = np.full((nf, n + 1, n + 1), -1, np.int64)
+        lattice[:, 0, 0], lattice[:, n, 0], lattice[:, 0, n] = faces[:, 0], faces[:, 1], faces[:, 2]
+        count = n_vertices
+        if n > 1:
+            # Edges (a→b) of each face: (v0→v1) points (i, 0); (v0→v2) (0, j); (v1→v2) (n−k, k).
+            pairs = np.concatenate([faces[:, [0, 1]], faces[:, [0, 2]], faces[:, [1, 2]]])
+            lo, hi = pairs.min(1), pairs.max(1)
+            uniq, inverse = np.unique(lo * (n_vertices + 1) + hi, return_inverse=True)
+            base = count + inverse.reshape(3, nf) * (n - 1)  # (3, F) first interior texel of each edge
+            forward = (pairs[:, 0] < pairs[:, 1]).reshape(3, nf)  # the face walks the edge low → high
+            count += len(uniq) * (n - 1)
+            for k in range(1, n):
+                idx = [np.where(forward[e], base[e] + k - 1, base[e] + (n - 1 - k)) for e in range(3)]
+                lattice[:, k, 0] = idx[0]
+                lattice[:, 0, k] = idx[1]
+                lattice[:, n - k, k] = idx[2]
+            interior = [(i, j) for i in range(1, n) for j in range(1, n) if i + j < n]
+            for m, (i, j) in enumerate(interior):
+                lattice[:, i, j] = count + np.arange(nf) * len(interior) + m
+            count += nf * len(interior)
+        self.lattice = torch.from_numpy(lattice.reshape(nf, -1))
+        self.n_texels = int(count)
+
+    def lookup(self, prim: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Texel ids (R, 3) and weights (R, 3) at hits (triangle `prim`, open3d barycentrics `uv`:
+        point = (1−u−v)·v0 + u·v1 + v·v2)."""
+        n = self.n
+        uu, vv = uv[:, 0].clamp(0, 1) * n, uv[:, 1].clamp(0, 1) * n
+        i0 = torch.floor(uu).clamp(0, n - 1)
+        j0 = torch.floor(vv).clamp(0, n - 1)
+        over = (i0 + j0) > n - 1  # on the far edge: step back into the last row
+        i0 = torch.where(over, (n - 1 - j0).clamp(min=0), i0)
+        fu, fv = uu - i0, vv - j0
+        upper = (fu + fv) > 1
+        i0l, j0l = i0.long(), j0.long()
+        s = n + 1
+        a = i0l * s + j0l
+        ids_lower = torch.stack([a, a + s, a + 1], 1)  # (i0,j0), (i0+1,j0), (i0,j0+1)
+        ids_upper = torch.stack([a + s + 1, a + 1, a + s], 1)  # (i0+1,j0+1), (i0,j0+1), (i0+1,j0)
+        w_lower = torch.stack([1 - fu - fv, fu, fv], 1)
+        w_upper = torch.stack([fu + fv - 1, 1 - fu, 1 - fv], 1)
+        local = torch.where(upper[:, None], ids_upper, ids_lower)
+        w = torch.where(upper[:, None], w_upper, w_lower).clamp(0, 1)
+        flat = self.lattice.reshape(-1)
+        ids = flat[prim[:, None] * (s * s) + local]
+        return ids, w
+
+
+@dataclass
+class StudentSpec:
+    n_faces: int
+    n_vertices: int
+    texels_per_edge: int = 3
+    features: int = 16
+    hidden: int = 32
+    geo_features: int = 15
+    half_width: float = 0.01
+
+
+class Student(nn.Module):
+    def __init__(self, spec: StudentSpec, faces: np.ndarray):
+        super().__init__()
+        self.spec = spec
+        self.texture = MeshTexture(faces, spec.n_vertices, spec.texels_per_edge)
+        self.table = nn.Parameter(torch.randn(self.texture.n_texels, spec.features) * 0.1)
+        self.mlp = nn.Sequential(nn.Linear(spec.features, spec.hidden), nn.ReLU(),
+                                 nn.Linear(spec.hidden, spec.geo_features + 2))
+        with torch.no_grad():
+            self.mlp[-1].bias[spec.geo_features] = 4.0  # opaque at the start
+
+    def to(self, *args, **kwargs):
+        out = super().to(*args, **kwargs)
+        self.texture.lattice = self.texture.lattice.to(self.table.device)
+        return out
+
+    def march(self, rays: dict) -> dict:
+        """The full field's `march` output for the rays (needs `prim`, `uv`, `t_hit`): composited
+        feature h, opacity acc and depth."""
+        ids, w = self.texture.lookup(rays["prim"], rays["uv"])
+        f = (self.table[ids] * w[..., None].to(self.table.dtype)).sum(1)
+        out = self.mlp(f)
+        g = self.spec.geo_features
+        acc = torch.sigmoid(out[:, g].float())
+        depth = rays["t_hit"] + torch.tanh(out[:, g + 1].float()) * self.spec.half_width
+        return {"weights": None, "acc": acc, "h": out[:, :g], "depth": depth, "t": None}
+
+
+def save_student(path, student: Student, extra: dict) -> None:
+    torch.save({"format": STUDENT_FORMAT, "spec": asdict(student.spec), "state": student.state_dict(), "extra": extra},
+               path)
+
+
+def load_student(path, faces: np.ndarray, device: str = "cpu") -> tuple[Student, dict]:
+    blob = torch.load(path, weights_only=True, map_location=device)
+    if blob.get("format") != STUDENT_FORMAT:
+        raise ValueError(f"{path}: unknown student format {blob.get('format')!r}")
+    spec = StudentSpec(**blob["spec"])
+    if spec.n_faces != len(faces):
+        raise ValueError(f"{path}: the student was distilled on a mesh of {spec.n_faces} faces, this one has "
+                         f"{len(faces)}; re-run the render stage")
+    student = Student(spec, faces)
+    student.load_state_dict(blob["state"])
+    student.to(device).eval()
+    return student, blob["extra"]
+
+
+@dataclass
+class DistilData:
+    rays: dict
+    """origins, dirs, t_hit, normals, prim, uv (+ near, far): (R, …) tensors on the CPU."""
+    h: torch.Tensor
+    acc: torch.Tensor
+    depth: torch.Tensor
+    vis: torch.Tensor
+    """(R, L) visibility of the training lights."""
+    responses: torch.Tensor
+    """(R, L, 3) float16 per-light responses of the full field."""
+
+
+def distil(student: Student, teacher, data: DistilData, lights: dict, steps: int, batch: int, lr: float,
+           w_output: float, output_batch: int, seed: int, device: str, half_width: float,
+           progress=lambda it, **k: it, log=None) -> dict:
+    """Fit the student to the full field's features and responses; returns the loss curve."""
+    gen = torch.Generator().manual_seed(seed)
+    student.to(device).train()
+    teacher.eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam([{"params": [student.table], "lr": lr},
+                            {"params": list(student.mlp.parameters()), "lr": lr * 0.3}], betas=(0.9, 0.99))
+    h_var = data.h.float().var(0).mean().clamp(min=1e-8)
+    n = data.h.shape[0]
+    history = []
+    t0 = time.perf_counter()
+    lt = {k: v.to(device) for k, v in lights.items()}
+    for step in progress(range(steps), total=steps, desc="distilling"):
+        f = 0.1 ** (step / max(steps, 1))
+        for g, base in zip(opt.param_groups, (lr, lr * 0.3)):
+            g["lr"] = base * f
+        ids = torch.randint(0, n, (batch,), generator=gen)
+        rays = {k: v[ids].to(device) for k, v in data.rays.items()}
+        march = student.march(rays)
+        h_t = data.h[ids].to(device).float()
+        loss_feat = ((march["h"].float() - h_t) ** 2).mean() / h_var
+        loss_acc = ((march["acc"] - data.acc[ids].to(device)) ** 2).mean()
+        loss_depth = (((march["depth"] - data.depth[ids].to(device)) / half_width) ** 2).mean()
+        loss = loss_feat + loss_acc + 0.1 * loss_depth
+        loss_out = torch.zeros(())
+        if w_output > 0 and output_batch > 0:
+            sub = slice(0, min(output_batch, batch))
+            r_sub = {k: v[sub] for k, v in rays.items()}
+            m_sub = {k: (v[sub] if torch.is_tensor(v) else v) for k, v in march.items()}
+            surf = teacher.surface(r_sub, m_sub)
+            resp = teacher.responses(r_sub, m_sub, surf, lt, data.vis[ids[sub]].to(device).float())["total"].float()
+            target = data.responses[ids[sub]].to(device).float()
+            loss_out = ((torch.sqrt(resp.clamp(min=0) + 1e-4) - torch.sqrt(target.clamp(min=0) + 1e-4)) ** 2).mean()
+            loss = loss + w_output * loss_out * 100.0
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 50 == 0 or step == steps - 1:
+            history.append({"step": step + 1, "seconds": time.perf_counter() - t0, "loss": float(loss.detach()),
+                            "feature": float(loss_feat.detach()), "acc": float(loss_acc.detach()),
+                            "depth": float(loss_depth.detach()), "output": float(loss_out.detach())})
+            if log is not None and step % 500 == 0:
+                log(f"distil step {step + 1}/{steps}: loss {float(loss):.4f} (feature {float(loss_feat):.4f}, "
+                    f"output {float(loss_out):.5f})")
+    student.eval()
+    for p in teacher.parameters():
+        p.requires_grad_(True)
+    return {"seconds": time.perf_counter() - t0, "history": history}
+
+
+def psnr_db(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))

@@ -1,0 +1,103 @@
+"""`pipeline bench`: the Pareto front and the scaling fit (pure functions, hand-computed cases),
+and `--quick` end to end on the tiny capture through the real runner."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from pipeline.bench import QUICK_SETTINGS, fit_power_law, pareto_front
+from pipeline.cli import main
+from pipeline.registry import default_registry
+
+
+def test_pareto_front_lower_is_better():
+    pts = [(1.0, 5.0),   # 0: fastest → on the front
+           (2.0, 3.0),   # 1: on the front
+           (3.0, 4.0),   # 2: slower and worse than 1
+           (4.0, 1.0),   # 3: most accurate → on the front
+           (2.0, 3.0),   # 4: duplicate of 1: neither beats the other, both kept
+           (5.0, 1.0),   # 5: as accurate as 3 but slower
+           (0.5, None),  # 6: no value: never on the front
+           (2.0, 3.5)]   # 7: as fast as 1 but worse
+    assert pareto_front(pts) == [0, 1, 4, 3]
+
+
+def test_pareto_front_higher_is_better_and_edge_cases():
+    psnr = [(10.0, 26.0), (20.0, 27.5), (30.0, 27.0), (40.0, 29.0), (5.0, float("nan"))]
+    assert pareto_front(psnr, higher_is_better=True) == [0, 1, 3]
+    assert pareto_front(psnr, higher_is_better=False) == [0]  # as an error, 26 is the best and the fastest
+    assert pareto_front([]) == []
+    assert pareto_front([(1.0, 1.0)]) == [0]
+
+
+def test_power_law_fit():
+    xs = [1e5, 1e6, 1e7]
+    alpha, c = fit_power_law(xs, [3.0 * x ** 1.5 for x in xs])
+    assert alpha == pytest.approx(1.5, abs=1e-9) and c == pytest.approx(3.0, rel=1e-6)
+    assert fit_power_law([1e5], [2.0]) is None  # one size: no exponent
+    alpha, _ = fit_power_law([1.0, 2.0, 4.0], [1.0, 2.2, 3.9])
+    assert 0.9 < alpha < 1.05
+
+
+@pytest.fixture(scope="module")
+def quick(tiny_capture, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    code = main(["bench", "--quick", "--out", str(out), "--capture", f"tiny={tiny_capture}"],
+                registry=default_registry())
+    assert code == 0
+    return out
+
+
+def test_quick_bench_records_every_setting_through_the_runner(quick):
+    result = json.loads((quick / "bench.json").read_text())
+    assert result["quick"] is True and result["sizes"] == ["tiny"]
+    assert result["captures"]["tiny"]["cameras"] == 16 and result["captures"]["tiny"]["N"] > 0
+    points = result["points"]
+    assert [(p["stage"], p["setting"]) for p in points] == [(s.stage, s.name) for s in QUICK_SETTINGS]
+    for p in points:
+        assert p["status"] == "ran", p
+        assert p["seconds"] > 0 and p["cpu_seconds"] > 0 and p["peak_rss_mb"] > 50
+        assert math.isfinite(p["value"]) and p["metric"].startswith(p["stage"] + ".")
+    # the three sfm settings shared one ingest and one calibrate run through the cache
+    work = quick / "work" / "tiny" / "stages"
+    assert [len(list((work / s).iterdir())) for s in ("ingest", "calibrate", "sfm")] == [1, 1, 3]
+    for name in result["figures"]:
+        assert (quick / name).read_bytes()[:4] == b"\x89PNG"
+    assert result["analysis"]["scaling"]["sfm"]["alpha"] is None  # one size: nothing to fit
+
+
+def test_quick_bench_fronts_match_the_recorded_points(quick):
+    result = json.loads((quick / "bench.json").read_text())
+    for group, front in result["analysis"]["fronts"].items():
+        size, stage, kind = group.split("/")
+        pts = [p for p in result["points"] if (p["size"], p["stage"], p["kind"]) == (size, stage, kind)
+               and p["status"] != "failed" and not p["incomplete"]]
+        assert [p["setting"] for p in pts] == front["points"]
+        expect = pareto_front([(p["seconds"], p["value"]) for p in pts], front["higher_is_better"])
+        assert front["front"] == [pts[i]["setting"] for i in expect]
+        # nothing on the front is dominated by any recorded point
+        sign = -1 if front["higher_is_better"] else 1
+        for name in front["front"]:
+            a = next(p for p in pts if p["setting"] == name)
+            assert not any(b["seconds"] <= a["seconds"] and sign * b["value"] <= sign * a["value"]
+                           and (b["seconds"], b["value"]) != (a["seconds"], a["value"]) for b in pts)
+
+
+def test_quick_bench_again_is_served_from_the_cache(quick, tiny_capture, capsys):
+    code = main(["bench", "--quick", "--out", str(quick), "--capture", f"tiny={tiny_capture}", "--stages", "sfm"],
+                registry=default_registry())
+    assert code == 0
+    result = json.loads((quick / "bench.json").read_text())
+    assert {p["stage"] for p in result["points"]} == {"sfm"}
+    assert {p["status"] for p in result["points"]} == {"cached"}
+    assert "| tiny | sfm | default |" in capsys.readouterr().out
+
+
+def test_bench_rejects_bad_options(tmp_path, capsys):
+    assert main(["bench", "--sizes", "huge", "--out", str(tmp_path)], registry=default_registry()) == 2
+    assert "--sizes: unknown size 'huge'" in capsys.readouterr().err
+    assert main(["bench", "--capture", f"tiny={tmp_path}", "--out", str(tmp_path)], registry=default_registry()) == 2
+    assert "capture.yaml not found" in capsys.readouterr().err
