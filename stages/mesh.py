@@ -54,7 +54,7 @@ class MeshConfig:
     window: int = option(7)
     """Side of the ZNCC window in depth-map pixels (odd)."""
     match_median: bool = option(True)
-    """Match on the per-pixel median over every lighting pattern shot by all cameras: it
+    """Match on the per-pixel median over every training lighting pattern shot by all cameras: it
     suppresses glints, which move between views (the sequinned hem fails to match without it)."""
     patterns: int = option(0)
     """Also match on this many single lighting patterns (the best-lit ones shared by every
@@ -94,14 +94,15 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "1"
+    version = "2"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
     def inputs(self, capture, config) -> StageInputs:
         m = capture.manifest
         files = ground_truth_files(capture, ("cameras.json", "scene.json", "mesh.ply"))
-        return StageInputs(files=tuple(files), manifest={"ground_truth": m.ground_truth})
+        return StageInputs(files=tuple(files), manifest={"ground_truth": m.ground_truth,
+                                                          "test_patterns": sorted(m.split.test_patterns)})
 
     def run(self, ctx: StageContext) -> StageResult:
         import open3d as o3d
@@ -124,7 +125,8 @@ class Mesh(Stage):
             raise StageInputError(f"mesh needs at least 2 registered cameras with shots; sfm registered "
                                   f"{len(ids)} ({', '.join(ids) or 'none'}); add overlapping views or give poses")
         t_start = time.perf_counter()
-        patterns = self._patterns(index, ids)
+        held_out = set(ctx.capture.manifest.split.test_patterns)
+        patterns = self._patterns(index, ids, held_out)
         channels = (["median"] if cfg.match_median else []) + patterns[:cfg.patterns]
         ctx.say(f"{len(ids)} views, matching on {', '.join(channels)}, device {device.type}")
         views, colours, originals = [], [], []
@@ -222,16 +224,20 @@ class Mesh(Stage):
             raise StageInputError("mesh config: " + "; ".join(problems) + "; fix them with --set mesh.FIELD=VALUE")
 
     @staticmethod
-    def _patterns(index: dict, ids: list[str]) -> list[str]:
-        """The lighting patterns shot by every camera, brightest mean garment level first."""
+    def _patterns(index: dict, ids: list[str], held_out: set[str] = frozenset()) -> list[str]:
+        """The training lighting patterns shot by every camera, brightest mean garment level first.
+        Test patterns (`split.test_patterns`) are left out: the radiance field is scored on them,
+        so no stage may learn anything from those images, geometry included."""
         levels: dict[str, list[float]] = {}
         for cam_id in ids:
             for s in index["cameras"][cam_id]["shots"]:
-                levels.setdefault(s["pattern"], []).append(s.get("garment_level", 0.0))
+                if s["pattern"] not in held_out:
+                    levels.setdefault(s["pattern"], []).append(s.get("garment_level", 0.0))
         shared = [p for p, v in levels.items() if len(v) >= len(ids)]
         if not shared:
-            raise StageInputError("mesh: no lighting pattern was shot by every registered camera; "
-                                  "the views cannot be matched photometrically (shoot one shared pattern)")
+            raise StageInputError("mesh: no training lighting pattern (outside split.test_patterns) was shot by "
+                                  "every registered camera; the views cannot be matched photometrically "
+                                  "(shoot one shared pattern)")
         shared.sort(key=lambda p: -float(np.mean(levels[p])))
         return shared
 

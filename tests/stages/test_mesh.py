@@ -107,3 +107,14 @@ def test_bad_settings_are_input_errors(tmp_path):
                    MeshConfig(window=6, match_median=False))
     with pytest.raises(StageInputError, match="window=6.*match on something"):
         Mesh().run(ctx)
+
+
+def test_matching_never_uses_test_patterns():
+    """The radiance field is scored on the test patterns' images, so geometry must not see them."""
+    shots = [{"pattern": p, "garment_level": lvl} for p, lvl in
+             (("olat_L00", 0.1), ("all_on", 0.5), ("colour_2", 0.9), ("colour_0", 0.3))]
+    index = {"cameras": {"a": {"shots": shots}, "b": {"shots": shots[:3]}}}
+    assert Mesh._patterns(index, ["a", "b"]) == ["colour_2", "all_on", "olat_L00"]
+    assert Mesh._patterns(index, ["a", "b"], {"colour_2"}) == ["all_on", "olat_L00"]
+    with pytest.raises(StageInputError, match="training lighting pattern"):
+        Mesh._patterns(index, ["a", "b"], {"colour_2", "all_on", "olat_L00"})
