@@ -30,8 +30,8 @@ from pipeline.config import option, runtime_option
 from pipeline.errors import StageFailed, StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
-from .geometry import closest_point_to_lines, umeyama
-from .ground_truth import ground_truth_files
+from .geometry import closest_point_to_lines
+from .ground_truth import align_to_ground_truth, ground_truth_files
 from .imaging import luminance
 
 
@@ -325,12 +325,11 @@ class Mesh(Stage):
 
         gt_cams = json.loads(ctx.input_path(rels["cameras.json"]).read_text())
         diag = float(json.loads(ctx.input_path(rels["scene.json"]).read_text())["bbox_diagonal"])
-        common = [k for k in ids if k in gt_cams]
-        if len(common) < 3:
+        sim3, common = align_to_ground_truth(cameras, gt_cams, ids)
+        if sim3 is None:
             ctx.skip_substep("mesh accuracy", f"only {len(common)} registered cameras have ground truth (3 needed)")
             return {}
-        s, R, t = umeyama(np.array([cameras[k]["center"] for k in common]),
-                          np.array([gt_cams[k]["center"] for k in common]))
+        s, R, t = sim3
         gt_mesh = o3d.io.read_triangle_mesh(str(ctx.input_path(rels["mesh.ply"])))
         gv, gf = np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.triangles)
         pred = mvs.sample_surface((s * (R @ V.T)).T + t, Fc, cfg.eval_points, seed=cfg.eval_seed)

@@ -45,8 +45,7 @@ from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from . import photometric as ps
 from .cameras import posed_cameras
-from .geometry import umeyama
-from .ground_truth import ground_truth_files
+from .ground_truth import align_to_ground_truth, ground_truth_files
 from .raycast import MeshCaster, camera_rays
 
 ESTIMATORS = ("ls", "robust", "mesh", "fused")
@@ -411,11 +410,11 @@ class Normals(Stage):
         if not gt_dir or f"{gt_dir}/cameras.json" not in ctx.declared_inputs:
             return None
         gt_cams = json.loads(ctx.input_path(f"{gt_dir}/cameras.json").read_text())
-        ids = [k for k, c in cameras.items() if c.get("registered") and k in gt_cams]
-        if len(ids) < 3:
+        sim3, ids = align_to_ground_truth(cameras, gt_cams)
+        if sim3 is None:
             ctx.skip_substep("normal accuracy", f"only {len(ids)} cameras registered (3 needed to align)")
             return None
-        _, R, _ = umeyama(np.array([cameras[k]["center"] for k in ids]), np.array([gt_cams[k]["center"] for k in ids]))
+        _, R, _ = sim3
         kinds = {}
         scene_rel = f"{gt_dir}/scene.json"
         if scene_rel in ctx.declared_inputs:

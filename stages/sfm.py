@@ -26,7 +26,7 @@ from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from .geometry import closest_point_to_lines, rotation_angle_deg, umeyama
-from .ground_truth import ground_truth_files
+from .ground_truth import align_to_ground_truth, ground_truth_files
 from .imaging import luminance, to_display_u8
 
 
@@ -457,13 +457,13 @@ class Sfm(Stage):
         gt = json.loads(ctx.input_path(rel).read_text())
         scene_rel = f"{gt_dir}/scene.json"
         diag = json.loads(ctx.input_path(scene_rel).read_text())["bbox_diagonal"] if scene_rel in ctx.declared_inputs else None
-        ids = [k for k, c in cameras.items() if c["registered"] and k in gt]
-        if len(ids) < 3:
+        sim3, ids = align_to_ground_truth(cameras, gt)
+        if sim3 is None:
             ctx.skip_substep("pose accuracy", f"only {len(ids)} cameras registered (3 needed to align)")
             return {}
+        s, Ra, ta = sim3
         est_c = np.array([cameras[k]["center"] for k in ids])
         gt_c = np.array([gt[k]["center"] for k in ids])
-        s, Ra, ta = umeyama(est_c, gt_c)
         rot_err = [rotation_angle_deg(np.array(cameras[k]["R"]) @ Ra.T @ np.array(gt[k]["R"]).T) for k in ids]
         aligned = (s * (Ra @ est_c.T)).T + ta
         norm = diag or float(np.linalg.norm(gt_c.max(axis=0) - gt_c.min(axis=0)))

@@ -15,7 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..geometry import rotation_angle_deg, umeyama
+from ..geometry import rotation_angle_deg
+from ..ground_truth import align_to_ground_truth
 from . import plots
 
 NO_GT = "the capture has no ground truth"
@@ -137,11 +138,9 @@ class Evaluation:
             self._align = ()
             cams, gt = self.cameras(), self.gt.json("cameras.json")
             if cams and gt:
-                ids = [k for k, c in cams["cameras"].items() if c.get("registered", True) and k in gt]
-                if len(ids) >= 3:
-                    s, R, t = umeyama(np.array([cams["cameras"][k]["center"] for k in ids]),
-                                      np.array([gt[k]["center"] for k in ids]))
-                    self._align = (s, R, t, ids)
+                sim3, ids = align_to_ground_truth(cams["cameras"], gt)
+                if sim3 is not None:
+                    self._align = (*sim3, ids)
         return self._align or None
 
     def diagonal(self) -> float | None:
