@@ -66,10 +66,11 @@ class MeshCaster:
             raise StageInputError(f"{path}: the mesh has no triangles; re-run the mesh stage (--force mesh)")
         return cls(np.asarray(mesh.vertices), np.asarray(mesh.triangles), smoothing)
 
-    def cast_hits(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> dict:
+    def cast_hits(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0, smooth: bool = True) -> dict:
         """The rays that hit: `pix` (their indices), `t`, the hit triangle `prim` and its
         barycentrics `uv`, the smooth `normal` and face normal `geom`, both turned towards the
-        ray's origin (two-sided cloth). `nthreads` of Embree (0: all)."""
+        ray's origin (two-sided cloth). `nthreads` of Embree (0: all). `smooth=False` skips the
+        smooth normal (`normal` is then `geom`) for callers that interpolate their own."""
         o3d = self._o3d
         rays = np.concatenate([np.broadcast_to(origins, dirs.shape), dirs], axis=1).astype(np.float32)
         out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
@@ -77,11 +78,14 @@ class MeshCaster:
         pix = np.nonzero(np.isfinite(t))[0]
         prim = out["primitive_ids"].numpy()[pix].astype(np.int64)
         uv = out["primitive_uvs"].numpy()[pix]
-        n = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv.astype(np.float64))
         g = self.face_normals[prim]
         facing = np.where(np.sum(g * dirs[pix], axis=1) > 0, -1.0, 1.0)[:, None]
-        g, n = g * facing, n * facing
-        normal = np.where(np.sum(n * g, axis=1, keepdims=True) > 0, n, g)
+        g = g * facing
+        if smooth:
+            n = ps.interpolate_vertex_normals(self.vertex_normals, self.faces, prim, uv.astype(np.float64)) * facing
+            normal = np.where(np.sum(n * g, axis=1, keepdims=True) > 0, n, g)
+        else:
+            normal = g
         return {"pix": pix, "t": t[pix], "prim": prim, "uv": uv.astype(np.float32), "normal": normal, "geom": g}
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:

@@ -166,18 +166,30 @@ class GarmentField(nn.Module):
 
     def surface(self, rays: dict, march: dict, code_override=None) -> dict:
         """BRDF parameters and the shading frame of every ray."""
-        h = march["h"]
+        return self.shading_frame(rays["normals"], self.surface_params(march["h"], code_override))
+
+    def surface_params(self, h: torch.Tensor, code_override=None) -> dict:
+        """What a surface point's composited feature h decides, whatever the view and the lights:
+        material assignment and code, γ, BRDF parameters, the normal's tilt from the mesh
+        normal, and `ray_code`, the view-independent part of the indirect MLP's first layer. The
+        real-time student bakes these per texel."""
         a, m, gamma = self.materials(h, code_override)
         out = self.appearance(torch.cat([h, m], dim=-1))
-        n0 = rays["normals"]
-        t0, b0 = tangent_frame(n0)
-        tilt = torch.tanh(out[:, 11:13]) * self.spec.max_normal_tilt
-        n = F.normalize(n0 + tilt[:, :1] * t0 + tilt[:, 1:2] * b0, dim=-1)
-        t, b = tangent_frame(n)
+        k = h.shape[1] + m.shape[1]
+        ray_code = F.linear(torch.cat([h, m], dim=-1), self.indirect_ray.weight[:, :k], self.indirect_ray.bias)
         return {"assign": a, "m": m, "gamma": gamma,
                 "albedo": torch.sigmoid(out[:, 0:3]) * 0.95, "f0": torch.sigmoid(out[:, 3:6]),
                 "alpha_t": 0.02 + 0.98 * torch.sigmoid(out[:, 6:7]), "alpha_b": 0.02 + 0.98 * torch.sigmoid(out[:, 7:8]),
-                "sheen": torch.sigmoid(out[:, 8:11]) * 1.5, "normal": n, "tangent": t, "bitangent": b}
+                "sheen": torch.sigmoid(out[:, 8:11]) * 1.5, "tilt": torch.tanh(out[:, 11:13]) * self.spec.max_normal_tilt,
+                "ray_code": ray_code}
+
+    def shading_frame(self, mesh_normals: torch.Tensor, params: dict) -> dict:
+        """`params` plus the shading normal (the mesh normal tilted by `tilt`) and its tangents."""
+        t0, b0 = tangent_frame(mesh_normals)
+        tilt = params["tilt"]
+        n = F.normalize(mesh_normals + tilt[:, :1] * t0 + tilt[:, 1:2] * b0, dim=-1)
+        t, b = tangent_frame(n)
+        return {**params, "normal": n, "tangent": t, "bitangent": b}
 
     def responses(self, rays: dict, march: dict, surf: dict, lights: dict, visibility: torch.Tensor) -> dict:
         """Per-light linear responses (R, L, 3): direct, indirect and their exposed sum."""
@@ -194,9 +206,15 @@ class GarmentField(nn.Module):
         r, nl = dist.shape
         local_v = local_v[:, 0]
         sh = sh_encode(local_v, self.spec.sh_degree)
-        per_ray = self.indirect_ray(torch.cat([march["h"], surf["m"], sh], dim=-1))
+        k = self.indirect_ray.weight.shape[1] - sh.shape[1]
+        per_ray = surf["ray_code"] + F.linear(sh.to(surf["ray_code"].dtype), self.indirect_ray.weight[:, k:])
         per_light = self.indirect_light(torch.cat([local_l, torch.log(dist.clamp(min=1e-3))[..., None]], dim=-1))
-        indirect = F.softplus(self.indirect(per_ray[:, None, :] + per_light)) * irr
+        if torch.is_grad_enabled():
+            pre = self.indirect(per_ray[:, None, :] + per_light)
+        else:  # rendering: the (R, L, hidden) activations in place (the frame's largest tensors)
+            lin = self.indirect[1]
+            pre = F.linear(per_light.add_(per_ray[:, None, :]).relu_(), lin.weight, lin.bias)
+        indirect = F.softplus(pre) * irr
         scale = torch.exp(self.log_exposure) * march["acc"][:, None, None]
         total = scale * (direct + surf["gamma"][:, None, None] * indirect)
         return {"direct": direct, "indirect": indirect, "total": total}

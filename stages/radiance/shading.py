@@ -58,31 +58,42 @@ def brdf_cos_local(albedo, f0, alpha_t, alpha_b, sheen, ll, vl):
 
 
 def _brdf_cos_local_fp32(albedo, f0, alpha_t, alpha_b, sheen, ll, vl):
-    albedo, f0, sheen = albedo[:, None], f0[:, None], sheen[:, None]
+    # Every per-(ray, light) quantity is a scalar of shape (R, L, 1); the colours are mixed in
+    # at the end by one batched matmul (R, L, 4) @ (R, 4, 3): broadcasting (R, 1, 3) against
+    # (R, L, 1) element by element was most of the BRDF's time on the CPU.
     at, ab = alpha_t[:, None], alpha_b[:, None]  # (R, 1, 1)
-    n_l = ll[..., 0:1]
-    n_v = vl[..., 0:1].clamp(min=1e-4)
-    lit = (n_l > 0).to(ll.dtype)
-    n_l_c = n_l.clamp(min=1e-6)
-    h = ll + vl
-    h_len = h.norm(dim=-1, keepdim=True)
-    normal = torch.zeros_like(h)
-    normal[..., 0] = 1.0
-    h = torch.where(h_len > 1e-8, h / h_len.clamp(min=1e-12), normal)
-    h_n, h_t, h_b = h[..., 0:1], h[..., 1:2], h[..., 2:3]
-    denom = ((h_t / at) ** 2 + (h_b / ab) ** 2 + h_n ** 2).clamp(min=1e-30)
-    d = 1.0 / (math.pi * at * ab * denom ** 2)
-    lam_l = _smith_lambda(n_l_c, ll[..., 1:2], ll[..., 2:3], at, ab)
-    lam_v = _smith_lambda(n_v, vl[..., 1:2], vl[..., 2:3], at, ab)
+    l_n, l_t, l_b = ll[..., 0:1], ll[..., 1:2], ll[..., 2:3]
+    v_n_raw, v_t, v_b = vl[..., 0:1], vl[..., 1:2], vl[..., 2:3]
+    n_v = v_n_raw.clamp(min=1e-4)
+    lit = (l_n > 0).to(ll.dtype)
+    n_l_c = l_n.clamp(min=1e-6)
+    h_n, h_t, h_b = l_n + v_n_raw, l_t + v_t, l_b + v_b
+    h_len = torch.sqrt(h_n * h_n + h_t * h_t + h_b * h_b)
+    degenerate = h_len <= 1e-8  # l = −v: take the normal as the half vector
+    inv = 1.0 / h_len.clamp(min=1e-12)
+    h_n = torch.where(degenerate, torch.ones_like(h_n), h_n * inv)
+    h_t = torch.where(degenerate, torch.zeros_like(h_t), h_t * inv)
+    h_b = torch.where(degenerate, torch.zeros_like(h_b), h_b * inv)
+    xt, xb = h_t / at, h_b / ab
+    denom = (xt * xt + xb * xb + h_n * h_n).clamp(min=1e-30)
+    d = 1.0 / (math.pi * at * ab * (denom * denom))
+    lam_l = _smith_lambda(n_l_c, l_t, l_b, at, ab)
+    lam_v = _smith_lambda(n_v, v_t, v_b, at, ab)
     g = 1.0 / (1.0 + lam_l + lam_v)
-    v_h = (vl * h).sum(-1, keepdim=True).clamp(0.0, 1.0)
-    fresnel = f0 + (1.0 - f0) * (1.0 - v_h) ** 5
-    spec = fresnel * (d * g / (4.0 * n_l_c * n_v))
-    diffuse = albedo / math.pi * (1.0 - f0.amax(-1, keepdim=True))
+    v_h = (v_n_raw * h_n + v_t * h_t + v_b * h_b).clamp(0.0, 1.0)
+    one_m = 1.0 - v_h
+    f5 = one_m * one_m
+    f5 = f5 * f5 * one_m  # (1 − v·h)^5
+    spec = d * g / (4.0 * n_l_c * n_v)
     sin_h = torch.sqrt((1.0 - h_n * h_n).clamp(min=1e-12, max=1.0))
     d_sheen = (2.0 + 1.0 / SHEEN_R) * sin_h ** (1.0 / SHEEN_R) / (2.0 * math.pi)
     v_sheen = 1.0 / (4.0 * (n_l_c + n_v - n_l_c * n_v))
-    return (diffuse + spec + sheen * (d_sheen * v_sheen)) * n_l_c * lit
+    cos = n_l_c * lit
+    # colour = cos·[diffuse + F0·spec + (1 − F0)·spec·F5 + sheen·D·V] (Schlick's F = F0 + (1 − F0) F5)
+    weights = torch.cat([cos, cos * spec, cos * spec * f5, cos * d_sheen * v_sheen], dim=-1)  # (R, L, 4)
+    diffuse = albedo / math.pi * (1.0 - f0.amax(-1, keepdim=True))
+    colours = torch.stack([diffuse, f0, 1.0 - f0, sheen], dim=1)  # (R, 4, 3)
+    return torch.bmm(weights, colours)
 
 
 def light_geometry(points: torch.Tensor, light_pos: torch.Tensor, light_is_point: torch.Tensor):
@@ -91,6 +102,8 @@ def light_geometry(points: torch.Tensor, light_pos: torch.Tensor, light_is_point
     diff = light_pos[None] - points[:, None]
     dist = diff.norm(dim=-1).clamp(min=1e-6)
     dir_point = diff / dist[..., None]
+    if not light_is_point.is_cuda and bool(light_is_point.all()):  # the usual stage: skip the distant branch
+        return dir_point, dist, 1.0 / (dist * dist)
     dir_far = light_pos[None].expand_as(diff)
     dir_far = dir_far / dir_far.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     is_point = light_is_point[None, :, None]

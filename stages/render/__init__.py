@@ -40,7 +40,6 @@ from .realtime import (
     GeometryPass,
     NeuralPass,
     Renderer,
-    cast_hits,
     pick_device,
     summarise,
 )
@@ -115,7 +114,7 @@ def _frame_of_pattern(capture, pattern: str) -> FrameLights:
 
 class Render(Stage):
     name = "render"
-    version = "1"
+    version = "2"
     upstream = ("ingest", "sfm", "mesh", "nerf")
     config_class = RenderConfig
     resources: ClassVar[dict[str, float]] = {"cpu": 1, "gpu": 1}
@@ -240,7 +239,7 @@ class Render(Stage):
             cam = cams_doc["cameras"][cam_id]
             cam = scaled_camera(cam, max(8, round(cam["width"] * scale)), max(8, round(cam["height"] * scale)))
             o, d = camera_rays(cam)
-            hits = cast_hits(caster, o[:1], d)
+            hits = caster.cast_hits(o[:1], d)
             pix = hits["pix"]
             if len(pix) == 0:
                 continue
@@ -282,6 +281,11 @@ class Render(Stage):
         acc = {"full": [0.0, 0], "student": [0.0, 0], "vs": [0.0, 0]}
         views = []
         timing = {"full": 0.0, "student": 0.0, "images": 0}
+        # the student as it renders while the camera moves: baked texels and texel shadows (one
+        # pass for every camera: a texel's visibility does not depend on the camera)
+        student_geo = GeometryPass(caster, extra["shadow_offset"], extra["bbox_margin"],
+                                   not extra.get("mesh_guided", True), texture=student.texture, texel_hold_frames=0,
+                                   mesh_normals=False)
         for cam_id in test_cams:
             entry = index["cameras"][cam_id]
             shots = [sh for sh in entry["shots"] if sh["pattern"] in test_patterns]
@@ -297,16 +301,17 @@ class Render(Stage):
             geo_pass = GeometryPass(caster, extra["shadow_offset"], extra["bbox_margin"], not extra.get("mesh_guided", True))
             path = StaticCamera(cam)
             passes = {"full": NeuralPass(model, extra, None, device, False, "full"),
-                      "student": NeuralPass(model, extra, student, device, False, "student")}
+                      "student": NeuralPass(model, extra, student, device, False, "student", caster=caster)}
             for sh in shots:
                 frame = _frame_of_pattern(capture, sh["pattern"])
-                geo = geo_pass.run(cam, path.pose_key(0), frame)
+                geos = {"full": geo_pass.run(cam, path.pose_key(0), frame),
+                        "student": student_geo.run(cam, path.pose_key(0), frame)}
                 gt = np.asarray(arr[sh["index"]]).astype(np.float32) / 65535.0
                 gt_d = to_display(gt)
                 preds = {}
                 for name, npass in passes.items():
                     t0 = time.perf_counter()
-                    img, _ = npass.run(geo, frame)
+                    img, _ = npass.run(geos[name], frame)
                     timing[name] += time.perf_counter() - t0
                     preds[name] = to_display(img.float().cpu().numpy())
                     e = mse(preds[name], gt_d, mask)

@@ -4,14 +4,18 @@
   (camera-space directions cached per intrinsics, rotated per pose), one ray cast against the
   mesh (hit depth, triangle, barycentrics, smooth normal), shadow rays to every light that is on.
   Cached while the camera holds still: the hits, and each light's visibility while that light
-  does not move.
+  does not move. While the camera moves (student modes), lights that hold still take their
+  shadows from per-texel visibility (`TexelShadows`) instead of shadow rays, and the thread also
+  blends the baked student's texels for the new pose (`BakedStudent`), so that the neural pass
+  only shades.
 - Neural pass (torch, the calling thread; CUDA with fp16 autocast when present): the field only
   at the few shell samples around each hit (full model, early ray termination) or the student
   at the hit itself, all rays of a frame in one batch; the frozen heads give BRDF parameters
   and per-light responses; a frame is the weighted sum of the responses of the lights that are
   on (light transport is linear). Cached while the camera holds still: the surface state (the
   field's features) and every light's response while that light does not move, so animating
-  intensities and colours costs one weighted sum; only moving lights are re-shaded.
+  intensities and colours costs one weighted sum; only moving lights are re-shaded. The student
+  is baked: its MLP and the field's view-independent heads run once per texel, not per pixel.
 - Overlap: the geometry pass of frame t+1 runs while the neural pass of frame t does (open3d
   and numpy release the GIL); torch uses `neural_threads` intra-op threads meanwhile.
 - Progressive refinement (`mode="progressive"`): the student renders while the view moves;
@@ -30,6 +34,7 @@ import numpy as np
 import torch
 
 from ..raycast import MeshCaster, camera_rays
+from .student import BakedStudent
 from .timeline import FrameLights
 
 MODES = ("full", "student", "progressive")
@@ -55,26 +60,61 @@ class Geometry:
     """CPU tensors per hit ray: origins, dirs, t_hit, normals, prim, uv (and near, far)."""
     vis: dict
     """light key → (R,) float32 tensor of shadow-ray visibility."""
+    prepared: tuple | None = None
+    """(march, surf) of the baked student for these hits, made in the geometry thread when the
+    pose changed (None: the neural pass makes its own)."""
     seconds: float = 0.0
     started: float = 0.0
     cpu_seconds: float = 0.0
 
 
-def cast_hits(caster: MeshCaster, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> dict:
-    """`MeshCaster.cast_hits` (hit triangle and barycentrics for the student's texture)."""
-    return caster.cast_hits(origins, dirs, nthreads)
+class TexelShadows:
+    """Shadow-ray visibility at the student's texels, for each side of the cloth, of the lights
+    that hold still: a surface point's shadow does not depend on the camera, so while the camera
+    moves a pixel blends its 3 texels' visibility instead of casting a shadow ray. Computed for a
+    light the second frame it keeps its position (`hold_frames`; a moving spot keeps per-pixel
+    shadow rays) and forgotten when it moves or goes off. Texels are `texels_per_edge` to a mesh edge, so
+    shadow edges are as sharp as the texture (the render stage scores this path)."""
 
+    def __init__(self, caster: MeshCaster, texture, offset: float, nthreads: int = 0, hold_frames: int = 1):
+        self.caster, self.offset, self.nthreads, self.hold_frames = caster, offset, nthreads, hold_frames
+        self.points, self.normals = texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
+        self._cache: dict = {}
+        self._seen: set = set()
 
-def shadow_visibility(caster: MeshCaster, points: np.ndarray, geom: np.ndarray, light_pos: np.ndarray,
-                      is_point: np.ndarray, offset: float, nthreads: int = 0) -> np.ndarray:
-    """`MeshCaster.visibility`: every light's shadow rays in one Embree call."""
-    return caster.visibility(points, geom, light_pos, is_point, offset, nthreads=nthreads)
+    def side(self, prim: np.ndarray, geom: np.ndarray) -> np.ndarray:
+        """0 where the camera sees the side the mesh's normals point to, else 1."""
+        return (np.sum(geom * self.caster.face_normals[prim], axis=1) < 0).astype(np.int64)
+
+    def lookup(self, keys: list, pos: np.ndarray, is_point: np.ndarray, need: set) -> dict:
+        """light key → (2, T) visibility, for the keys in `need` that held still since the last
+        call (every key with `hold_frames=0`) or are cached; `keys` are all the lights on now
+        (the ones the next call may reuse)."""
+        out, todo = {}, []
+        for k, key in enumerate(keys):
+            if key in self._cache:
+                out[key] = self._cache[key]
+            elif key in need and (self.hold_frames == 0 or key in self._seen):
+                todo.append(k)
+        if todo:
+            both = np.concatenate([self.normals, -self.normals])
+            pts = np.concatenate([self.points, self.points])
+            v = self.caster.visibility(pts, both, pos[todo], is_point[todo], self.offset, nthreads=self.nthreads)
+            for col, k in enumerate(todo):
+                out[keys[k]] = torch.from_numpy(np.ascontiguousarray(v[:, col].reshape(2, -1)))
+        self._cache, self._seen = out, set(keys)
+        return out
 
 
 class GeometryPass:
     def __init__(self, caster: MeshCaster, shadow_offset: float, bbox_margin: float, need_near_far: bool,
-                 nthreads: int = 0):
+                 nthreads: int = 0, prepare=None, texture=None, texel_hold_frames: int = 1, mesh_normals: bool = True):
         self.caster = caster
+        self.mesh_normals = mesh_normals  # smooth normals per hit (the full field's shading needs them)
+        self.prepare = prepare
+        self.texture = texture
+        self.texel_shadows = (TexelShadows(caster, texture, shadow_offset, nthreads, texel_hold_frames)
+                              if texture is not None else None)
         self.nthreads = nthreads
         self.shadow_offset = shadow_offset
         self.bbox_margin = bbox_margin
@@ -121,7 +161,7 @@ class GeometryPass:
             cand = self._candidates(cam, R, centre)
             dirs = self._camera_dirs(cam)
             dirs = (dirs if cand is None else dirs[cand]) @ R
-            hits = cast_hits(self.caster, centre[None], dirs, self.nthreads)
+            hits = self.caster.cast_hits(centre[None], dirs, self.nthreads, smooth=self.mesh_normals)
             d = dirs[hits["pix"]]
             if cand is not None:
                 hits["pix"] = cand[hits["pix"]]
@@ -131,28 +171,42 @@ class GeometryPass:
                     "dirs": torch.from_numpy(d.astype(np.float32)),
                     "t_hit": torch.from_numpy(hits["t"].astype(np.float32)),
                     "normals": torch.from_numpy(hits["normal"].astype(np.float32)),
+                    "geom": torch.from_numpy(hits["geom"].astype(np.float32)),
                     "prim": torch.from_numpy(hits["prim"]), "uv": torch.from_numpy(hits["uv"])}
+            if self.texture is not None:
+                rays["texel_ids"], rays["texel_w"] = self.texture.lookup(rays["prim"], rays["uv"])
+                rays["side"] = hits["side"] = torch.from_numpy(self.texel_shadows.side(hits["prim"], hits["geom"]))
             if self.need_near_far:
                 near, far = self.caster.near_far(o, d, self.bbox_margin)
                 rays["near"], rays["far"] = torch.from_numpy(near.astype(np.float32)), torch.from_numpy(far.astype(np.float32))
             hits["rays"] = rays
+            prepared = self.prepare(rays) if self.prepare is not None and len(hits["pix"]) else None
             self._pose, self._hits, self._vis = pose_key, hits, {}
+        else:
+            prepared = None
         hits = self._hits
         vis = {}
         lights = frame.lights
         todo = []
-        for k, lid in enumerate(lights.ids):
-            if not np.any(frame.weights[k] > 0):
-                continue
-            key = _light_key(lid, lights.pos[k])
+        on = [k for k, lid in enumerate(lights.ids) if np.any(frame.weights[k] > 0)]
+        keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+        texel = {}
+        if self.texel_shadows is not None and len(hits["pix"]):
+            need = {key for key in keys if key not in self._vis}
+            texel = self.texel_shadows.lookup(keys, lights.pos[on], lights.is_point[on], need)
+        for k, key in zip(on, keys):
             if key in self._vis:
                 vis[key] = self._vis[key]
+            elif key in texel:
+                ids, w = hits["rays"]["texel_ids"], hits["rays"]["texel_w"]
+                v = torch.take(texel[key], hits["side"][:, None] * texel[key].shape[1] + ids)  # (R, 3), the hit's side
+                vis[key] = (v * w).sum(1)
             else:
                 todo.append((k, key))
         if todo and len(hits["pix"]):
             idx = [k for k, _ in todo]
-            v = shadow_visibility(self.caster, hits["points"], hits["geom"], lights.pos[idx], lights.is_point[idx],
-                                  self.shadow_offset, self.nthreads)
+            v = self.caster.visibility(hits["points"], hits["geom"], lights.pos[idx], lights.is_point[idx],
+                                      self.shadow_offset, nthreads=self.nthreads)
             for col, (_, key) in enumerate(todo):
                 vis[key] = torch.from_numpy(np.ascontiguousarray(v[:, col]))
         elif todo:
@@ -160,7 +214,7 @@ class GeometryPass:
                 vis[key] = torch.zeros(0)
         self._vis = vis  # lights that moved or went off are forgotten
         w, h = int(cam["width"]), int(cam["height"])
-        return Geometry(pose_key, w, h, hits["pix"], hits["rays"], vis, time.perf_counter() - t0, t0,
+        return Geometry(pose_key, w, h, hits["pix"], hits["rays"], vis, prepared, time.perf_counter() - t0, t0,
                         time.thread_time() - c0)
 
 
@@ -177,7 +231,7 @@ class _State:
 
 class NeuralPass:
     def __init__(self, model, extra: dict, student=None, device: str = "cpu", mixed_precision: bool = True,
-                 mode: str = "full", refine_rays: int = 8192, early_stop: float = 1e-4):
+                 mode: str = "full", refine_rays: int = 8192, early_stop: float = 1e-4, caster: MeshCaster | None = None):
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
         if mode != "full" and student is None:
@@ -187,6 +241,9 @@ class NeuralPass:
         self.amp = device.startswith("cuda") and mixed_precision
         self.samples = extra["samples"] if extra.get("mesh_guided", True) else extra["uniform_samples"]
         self._state: _State | None = None
+        # The unlit ablation reads the composited feature itself, which baking drops.
+        self.baked = (BakedStudent.of(student, model, caster)
+                      if student is not None and caster is not None and model.spec.use_lighting else None)
 
     def _autocast(self):
         return torch.autocast(device_type="cuda", dtype=torch.float16, enabled=self.amp)
@@ -195,7 +252,17 @@ class NeuralPass:
         return self.model.march(rays, self.samples, self.extra["half_width"], False,
                                 self.extra.get("mesh_guided", True), None, self.early_stop)
 
+    def prepare(self, rays: dict) -> tuple[dict, dict] | None:
+        """The baked student's surface state for a new pose's hits (thread-safe: reads only the
+        baked table); None where the neural pass must make its own."""
+        if self.mode == "full" or self.baked is None:
+            return None
+        with torch.no_grad(), self._autocast():
+            return self.baked.surface({k: v.to(self.device, non_blocking=True) for k, v in rays.items()}, self.model)
+
     def _surface(self, rays: dict, use_student: bool) -> tuple[dict, dict]:
+        if use_student and self.baked is not None:
+            return self.baked.surface(rays, self.model)
         march = self.student.march(rays) if use_student else self._full_march(rays)
         march = {k: v for k, v in march.items() if k in ("acc", "h", "depth")}
         return march, self.model.surface(rays, march)
@@ -215,21 +282,27 @@ class NeuralPass:
         rays = {k: v[sl] for k, v in state.rays.items()}
         march, surf = self._surface(rays, use_student=False)
         for k, v in march.items():
-            state.march[k][sl] = v.to(state.march[k].dtype)
+            if k in state.march:  # the baked student keeps no composited feature
+                state.march[k][sl] = v.to(state.march[k].dtype)
         for k, v in surf.items():
-            state.surf[k][sl] = v.to(state.surf[k].dtype)
+            if k in state.surf:
+                state.surf[k][sl] = v.to(state.surf[k].dtype)
         state.refined = b
         state.refine_slice = sl  # the cached responses of these rows are recomputed below
 
-    def run(self, geo: Geometry, frame: FrameLights) -> tuple[torch.Tensor, dict]:
-        """Linear image (H, W, 3) float32 on the device, and what was done."""
+    def run(self, geo: Geometry, frame: FrameLights, display: bool = False) -> tuple[torch.Tensor | np.ndarray, dict]:
+        """Linear image (H, W, 3) float32 on the device (`display`: 8-bit sRGB on the host,
+        encoded at the garment's pixels only), and what was done."""
         dev = self.device
         info = {"refined": None}
         with torch.no_grad(), self._autocast():
             state = self._state
             if state is None or state.pose_key != geo.pose_key:
                 rays = {k: v.to(dev, non_blocking=True) for k, v in geo.rays.items()}
-                march, surf = self._surface(rays, use_student=self.mode != "full")
+                if geo.prepared is not None and self.mode != "full":
+                    march, surf = geo.prepared
+                else:
+                    march, surf = self._surface(rays, use_student=self.mode != "full")
                 state = self._state = _State(geo.pose_key, rays, march, surf)
             elif self.mode == "progressive":
                 self._refine(state)
@@ -266,16 +339,22 @@ class NeuralPass:
                         colour += w[k] * state.responses[key]
                 else:
                     colour = self.model.unlit_colour(state.rays, state.march, state.surf).float()
+            if self.mode == "progressive":
+                info["refined"] = state.refined / max(n, 1)
+            if display:
+                image = np.zeros((geo.height * geo.width, 3), np.uint8)  # the background is black in sRGB too
+                if n:
+                    image[geo.pix] = to_srgb8(colour)
+                return image.reshape(geo.height, geo.width, 3), info
             image = torch.zeros(geo.height * geo.width, 3, device=dev)
             if n:
                 image[torch.from_numpy(geo.pix).to(dev)] = colour
-            if self.mode == "progressive":
-                info["refined"] = state.refined / max(n, 1)
         return image.reshape(geo.height, geo.width, 3), info
 
 
 def to_srgb8(image: torch.Tensor) -> np.ndarray:
-    """Linear float image → 8-bit sRGB (H, W, 3) on the host (what a viewer displays)."""
+    """Linear float colours (any shape, last axis RGB) → 8-bit sRGB on the host (what a viewer
+    displays)."""
     x = image.clamp(0, 1)
     x = torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055)
     return (x * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
@@ -304,9 +383,13 @@ class Renderer:
     def __init__(self, model, extra: dict, caster: MeshCaster, intensities: dict, student=None, device: str = "cpu",
                  mode: str = "full", mixed_precision: bool = True, overlap: bool = True, refine_rays: int = 8192,
                  neural_threads: int = 1):
+        self.neural = NeuralPass(model, extra, student, device, mixed_precision, mode, refine_rays, caster=caster)
+        # With overlap, the geometry thread also blends the baked student's texels for a new pose.
         self.geometry = GeometryPass(caster, extra["shadow_offset"], extra["bbox_margin"],
-                                     not extra.get("mesh_guided", True), nthreads=1 if overlap else 0)
-        self.neural = NeuralPass(model, extra, student, device, mixed_precision, mode, refine_rays)
+                                     not extra.get("mesh_guided", True), nthreads=1 if overlap else 0,
+                                     prepare=self.neural.prepare if overlap else None,
+                                     texture=student.texture if student is not None and mode != "full" else None,
+                                     mesh_normals=mode != "student" or self.neural.baked is None)
         self.intensities = intensities
         self.overlap = overlap
         self.neural_threads = neural_threads
@@ -335,8 +418,7 @@ class Renderer:
                 t_n = time.perf_counter()
                 c_n = time.thread_time()
                 frame = timeline.at(float(times[i]), self.intensities)
-                image, info = self.neural.run(geo, frame)
-                out = to_srgb8(image) if display else image
+                out, info = self.neural.run(geo, frame, display)
                 if self.device.startswith("cuda"):
                     torch.cuda.synchronize()
                 now = time.perf_counter()

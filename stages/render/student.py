@@ -33,6 +33,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..radiance.shading import tangent_frame
+
 STUDENT_FORMAT = 1
 
 
@@ -66,6 +68,23 @@ class MeshTexture:
         self.lattice = torch.from_numpy(lattice.reshape(nf, -1))
         self.n_texels = int(count)
 
+    def texel_points(self, faces: np.ndarray, vertices: np.ndarray, vertex_normals: np.ndarray):
+        """World position (T, 3) and unit smooth normal (T, 3) of every texel (the lattice point's
+        barycentric blend of its face's vertices and vertex normals)."""
+        n, faces = self.n, np.asarray(faces, np.int64)
+        lattice = self.lattice.cpu().numpy().reshape(len(faces), n + 1, n + 1)
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        ok = (i + j) <= n
+        bu, bv = i[ok] / n, j[ok] / n  # open3d barycentrics: (1 − u − v) v0 + u v1 + v v2
+        ids = lattice[:, ok].reshape(-1)
+        w = np.stack([1 - bu - bv, bu, bv], 1)  # (k, 3)
+        points = np.zeros((self.n_texels, 3))
+        normals = np.zeros((self.n_texels, 3))
+        points[ids] = np.einsum("kc,fcd->fkd", w, np.asarray(vertices, np.float64)[faces]).reshape(-1, 3)
+        normals[ids] = np.einsum("kc,fcd->fkd", w, np.asarray(vertex_normals, np.float64)[faces]).reshape(-1, 3)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        return points, normals
+
     def lookup(self, prim: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Texel ids (R, 3) and weights (R, 3) at hits (triangle `prim`, open3d barycentrics `uv`:
         point = (1−u−v)·v0 + u·v1 + v·v2)."""
@@ -76,7 +95,9 @@ class MeshTexture:
         over = (i0 + j0) > n - 1  # on the far edge: step back into the last row
         i0 = torch.where(over, (n - 1 - j0).clamp(min=0), i0)
         fu, fv = uu - i0, vv - j0
-        upper = (fu + fv) > 1
+        # the upper sub-triangle exists only off the far edge; u + v a rounding error above 1
+        # must not step past the lattice (its unset entries are -1)
+        upper = ((fu + fv) > 1) & ((i0 + j0) < n - 1)
         i0l, j0l = i0.long(), j0.long()
         s = n + 1
         a = i0l * s + j0l
@@ -86,8 +107,8 @@ class MeshTexture:
         w_upper = torch.stack([fu + fv - 1, 1 - fu, 1 - fv], 1)
         local = torch.where(upper[:, None], ids_upper, ids_lower)
         w = torch.where(upper[:, None], w_upper, w_lower).clamp(0, 1)
-        flat = self.lattice.reshape(-1)
-        ids = flat[prim[:, None] * (s * s) + local]
+        w = w / w.sum(1, keepdim=True).clamp(min=1e-12)
+        ids = torch.take(self.lattice, prim[:, None] * (s * s) + local)
         return ids, w
 
 
@@ -128,6 +149,88 @@ class Student(nn.Module):
         acc = torch.sigmoid(out[:, g].float())
         depth = rays["t_hit"] + torch.tanh(out[:, g + 1].float()) * self.spec.half_width
         return {"weights": None, "acc": acc, "h": out[:, :g], "depth": depth, "t": None}
+
+
+class BakedStudent:
+    """The student baked for rendering: its MLP and the field's view-independent heads
+    (`surface_params`) evaluated once at every texel, so that a frame only blends the 3 texels
+    of each hit (one gather) and builds the shading frame; what depends on the view and the
+    lights (BRDF, the indirect term's view and light parts) still runs per pixel.
+
+    Blending outputs rather than features is exact at texels and linear between them, where the
+    student proper interpolates features and then applies its MLP: the render stage scores the
+    baked student against the full model on the test split."""
+
+    #: per-texel quantities kept (all but the material assignment, which shading never reads);
+    #: the shading normal for each side of the cloth, tilted as the field tilts it there
+    KEYS = ("acc", "offset", "m", "gamma", "albedo", "f0", "alpha_t", "alpha_b", "sheen", "ray_code",
+            "normal_front", "normal_back")
+
+    def __init__(self, student: Student, model, texel_normals: np.ndarray, chunk: int = 65536):
+        self.texture = student.texture
+        self.half_width = student.spec.half_width
+        g = student.spec.geo_features
+        device = student.table.device
+        normals = torch.as_tensor(texel_normals, dtype=torch.float32, device=device)
+        parts: dict[str, list] = {k: [] for k in self.KEYS}
+        with torch.no_grad():
+            for a in range(0, student.table.shape[0], chunk):
+                out = student.mlp(student.table[a:a + chunk])
+                params = model.surface_params(out[:, :g].float())
+                params["acc"] = torch.sigmoid(out[:, g].float())[:, None]
+                params["offset"] = torch.tanh(out[:, g + 1].float())[:, None] * self.half_width
+                params["gamma"] = params["gamma"][:, None]
+                n0 = normals[a:a + chunk]
+                params["normal_front"] = model.shading_frame(n0, params)["normal"]
+                params["normal_back"] = model.shading_frame(-n0, params)["normal"]
+                for k in self.KEYS:
+                    parts[k].append(params[k].float())
+        self.sizes = {k: parts[k][0].shape[1] for k in self.KEYS}
+        self.table = torch.cat([torch.cat(parts[k]) for k in self.KEYS], dim=1).contiguous().to(device)
+
+    @classmethod
+    def of(cls, student: Student, model, caster) -> BakedStudent:
+        """The bake of `student` with `model`'s heads on `caster`'s mesh (a `MeshCaster`: its
+        vertex normals give the texels' normals), made once per (student weights, model, mesh)."""
+        key = (id(model), id(caster), student.table._version, student.table.data_ptr())
+        cached = getattr(student, "_baked", None)
+        if cached is None or cached[0] != key:
+            _, normals = student.texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
+            cached = (key, cls(student, model, normals))
+            student._baked = cached
+        return cached[1]
+
+    def to(self, device) -> BakedStudent:
+        self.table = self.table.to(device)
+        self.texture.lattice = self.texture.lattice.to(device)
+        return self
+
+    def surface(self, rays: dict, model) -> tuple[dict, dict]:
+        """(march, surf) of the hits in `rays` (`prim`, `uv`, `t_hit`, `geom`: the face normal
+        turned towards the camera), as the full field's `march` and `surface` would give them;
+        `texel_ids`, `texel_w` and `side` when the geometry pass made them."""
+        if "texel_ids" in rays:  # the geometry pass looked them up already
+            ids, w = rays["texel_ids"], rays["texel_w"]
+        else:
+            ids, w = self.texture.lookup(rays["prim"], rays["uv"])
+        # index_select + two addcmuls: several times faster on the CPU than advanced indexing
+        # and an einsum over (R, 3, C)
+        g = self.table.index_select(0, ids.reshape(-1)).view(ids.shape[0], 3, -1)
+        w = w.to(self.table.dtype)
+        blend = torch.addcmul(torch.addcmul(g[:, 0] * w[:, :1], g[:, 1], w[:, 1:2]), g[:, 2], w[:, 2:3])
+        vals, a = {}, 0
+        for k in self.KEYS:
+            vals[k] = blend[:, a:a + self.sizes[k]]
+            a += self.sizes[k]
+        march = {"acc": vals.pop("acc")[:, 0], "depth": rays["t_hit"] + vals.pop("offset")[:, 0]}
+        vals["gamma"] = vals["gamma"][:, 0]
+        front, back = vals.pop("normal_front"), vals.pop("normal_back")
+        # the side of the cloth the camera sees: where the turned face normal agrees with the
+        # front (mesh-oriented) shading normal
+        seen_front = (front * rays["geom"]).sum(1, keepdim=True) > 0 if "side" not in rays else (rays["side"] == 0)[:, None]
+        n = torch.nn.functional.normalize(torch.where(seen_front, front, back), dim=-1)
+        t, b = tangent_frame(n)
+        return march, {**vals, "normal": n, "tangent": t, "bitangent": b}
 
 
 def save_student(path, student: Student, extra: dict) -> None:

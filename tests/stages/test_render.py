@@ -160,6 +160,13 @@ def test_mesh_texture_is_continuous_across_shared_edges():
     uv = rng.dirichlet([1, 1, 1], 200)[:, 1:]
     ids, w = tex.lookup(torch.zeros(200, dtype=torch.long), torch.tensor(uv, dtype=torch.float32))
     assert torch.allclose(w.sum(1), torch.ones(200), atol=1e-6) and (w >= 0).all()
+    # barycentrics a rounding error past the far edge (u + v > 1, as Embree can return) stay on it
+    for n in (1, 2, 3, 4):
+        tex = MeshTexture(faces, 4, n)
+        uv = torch.tensor([[0.7, 0.3 + 1e-6], [1.0 + 1e-6, 0.0], [0.0, 1.0 + 1e-6], [0.5, 0.5 + 3e-7]])
+        ids, w = tex.lookup(torch.zeros(4, dtype=torch.long), uv)
+        assert (ids >= 0).all() and (ids < tex.n_texels).all(), n
+        assert torch.allclose(w.sum(1), torch.ones(4), atol=1e-6) and (w >= 0).all()
 
 
 # -- on the trained field ----------------------------------------------------------------------------
