@@ -1,7 +1,8 @@
 # Preset "fast": values over each stage config's defaults (the defaults are the "default" preset).
 # Sections are "run" and the stage names; `pipeline config --preset fast` lists every field.
 run: {}
-# mesh on small: Chamfer 0.35 % / F-score 0.956 in 13 s (default: 0.31 % / 0.957 in 19 s).
+# mesh on small: Chamfer 0.33 % / F-score 0.956 in 11 s (default: 0.29 % / 0.955 in 16 s); fused
+# normals 5.67°, denim 3.20° (default 5.41°, 2.70°).
 mesh:
   depth_scale: 0.25
   num_depths: 24

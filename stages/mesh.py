@@ -59,6 +59,13 @@ class MeshConfig:
     patterns: int = option(0)
     """Also match on this many single lighting patterns (the best-lit ones shared by every
     camera) as extra channels: diffuse shading is the same from every view."""
+    dark_rel: float = option(0.13)
+    """Leave unmatched the pixels darker than this fraction of the view's median garment level
+    (in the matching image, the square root of luminance: 0.13 is 1.7 % in linear light). The
+    inside of a neckline seen from above is that dark: it matched the opening's rim at every
+    depth, all neighbours agreed, and the TSDF closed the neckline with a lid (on `small`: 3.8 %
+    of the denim's pixels, half of its normal error). Other views fill such pixels, or the
+    hole closing does (`max_hole_rel`)."""
     max_cost: float = option(0.6)
     """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
     min_consistent: int = option(2)
@@ -77,8 +84,11 @@ class MeshConfig:
     """TSDF truncation distance in voxels."""
     min_component_rel: float = option(0.05)
     """Drop mesh components whose diagonal is under this fraction of the whole mesh's."""
-    max_hole_edges: int = option(30)
-    """Close holes bounded by up to this many edges (the neckline and hem are far longer)."""
+    max_hole_rel: float = option(0.3)
+    """Close holes whose perimeter is up to this fraction of the visual hull's bounding-box
+    diagonal (in TSDF voxels: max_hole_rel / voxel_rel edges); a cloth's neckline and hem are far
+    longer and stay open. On `small` (hull diagonal 2.2 m) 0.3 closes the gaps that dark print
+    leaves in the front (denim 3.44° → 2.68°); 0.6 closed the neckline (denim 11.3°)."""
     target_faces: int = option(200_000)
     """Faces of `mesh.ply` after quadric decimation (0 keeps all)."""
     preview_faces: int = option(20_000)
@@ -94,7 +104,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "2"
+    version = "3"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -152,7 +162,8 @@ class Mesh(Stage):
             far = np.where(ok, np.minimum(far, near + search), 0).astype(np.float32)
             far = np.where(ok & (far <= near), near + search, far)
             depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.num_depths,
-                                          window=cfg.window, top_k=cfg.top_k, device=device)
+                                          window=cfg.window, top_k=cfg.top_k, device=device,
+                                          min_level=cfg.dark_rel * garment_level(views[i]))
             depth[cost > cfg.max_cost] = 0
             raw.append(depth)
         t_sweep = time.perf_counter() - t0
@@ -173,7 +184,8 @@ class Mesh(Stage):
         V, Fc, C = mvs.fuse_tsdf(views, filtered, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
         n_fused = len(Fc)
         V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
-                                  max_hole_edges=cfg.max_hole_edges, target_faces=cfg.target_faces)
+                                  max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
+                                  target_faces=cfg.target_faces)
         if len(Fc) == 0:
             raise StageInputError("mesh: the fused surface is empty; too few consistent depths")
         Vp, Fp, Cp = mvs.decimate(V, Fc, cfg.preview_faces, C)
@@ -216,6 +228,10 @@ class Mesh(Stage):
             problems.append(f"window={cfg.window} (an odd number, at least 3)")
         if cfg.num_sources < 1 or cfg.top_k < 1:
             problems.append("num_sources and top_k must be at least 1")
+        if not 0 <= cfg.dark_rel < 1:
+            problems.append(f"dark_rel={cfg.dark_rel} (0 ≤ dark_rel < 1)")
+        if cfg.max_hole_rel < 0:
+            problems.append(f"max_hole_rel={cfg.max_hole_rel} (at least 0)")
         if cfg.voxel_rel <= 0 or cfg.depth_range_rel <= 0:
             problems.append("voxel_rel and depth_range_rel must be positive")
         if cfg.patterns < 0 or (cfg.patterns == 0 and not cfg.match_median):
@@ -340,6 +356,13 @@ class Mesh(Stage):
         return {"mesh.chamfer_rel": d["chamfer"] / diag, "mesh.fscore": d["fscore"],
                 "mesh.precision": d["precision"], "mesh.recall": d["recall"],
                 "mesh.accuracy_rel": d["accuracy"] / diag, "mesh.completeness_rel": d["completeness"] / diag}
+
+
+def garment_level(view) -> float:
+    """Median of the first matching channel over the view's mask (0 without a mask)."""
+    if view.mask is None or not view.mask.any():
+        return 0.0
+    return float(np.median(view.image[..., 0][view.mask]))
 
 
 def _to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:

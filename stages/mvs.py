@@ -218,7 +218,7 @@ def _box(x: torch.Tensor, k: int) -> torch.Tensor:
 
 def plane_sweep(ref: View, sources: list[View], near: np.ndarray, far: np.ndarray, num_depths: int,
                 window: int = 7, top_k: int = 2, device: torch.device | None = None,
-                min_std: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+                min_std: float = 1e-3, min_level: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Depth and matching cost (1 - ZNCC, 0 best, 2 worst) of every reference pixel with
     `far > near > 0`.
 
@@ -228,7 +228,9 @@ def plane_sweep(ref: View, sources: list[View], near: np.ndarray, far: np.ndarra
     source is warped by projecting the hypothesis points (bilinear sampling), the per-channel
     ZNCC over a `window` x `window` box is averaged over channels, and the `top_k` best sources
     are averaged (robust to occlusion). The winning hypothesis is refined by a parabola through
-    its neighbours' costs; a win at either end of the range is rejected (depth 0)."""
+    its neighbours' costs; a win at either end of the range is rejected (depth 0). Pixels whose
+    own level (first channel) is under `min_level` are not matched: too dark to carry texture,
+    they match a smooth ramp at any depth, and the neighbours agree on the wrong one."""
     device = device or default_device()
     valid = (near > 0) & (far > near)
     depth_out = np.zeros(near.shape, np.float32)
@@ -250,7 +252,7 @@ def plane_sweep(ref: View, sources: list[View], near: np.ndarray, far: np.ndarra
     mu0 = _box(img, window)
     var0 = (_box(img * img, window) - mu0 * mu0).clamp_min(0)
     std0 = var0.sqrt()
-    textured = (std0 > min_std).all(dim=1)[0]
+    textured = (std0 > min_std).all(dim=1)[0] & (img[0, 0] >= min_level)
 
     # Source pixel of hypothesis depth d: x_s ~ d * A_s p + b_s (homogeneous).
     vs, us = torch.meshgrid(torch.arange(r0, r1, dtype=torch.float64, device=device),

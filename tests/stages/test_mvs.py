@@ -111,6 +111,23 @@ def test_plane_sweep_rejects_a_range_that_misses_the_surface(plane_rig):
     assert ((depth > 0) & (cost < 0.3)).mean() < 0.05
 
 
+def test_plane_sweep_leaves_pixels_darker_than_min_level_unmatched(plane_rig):
+    views, depths = plane_rig
+    near = np.full((H, W), 1.6, np.float32)
+    far = np.full((H, W), 2.6, np.float32)
+    level = float(np.percentile(views[0].image[..., 0], 30))
+    dark = views[0].image[..., 0] < level
+    depth, _ = mvs.plane_sweep(views[0], views[1:], near, far, 32, device=torch.device("cpu"), min_level=level)
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True
+    assert dark[inner].mean() > 0.2
+    assert (depth[inner & dark] == 0).all()  # too dark: not matched at all
+    bright = inner & ~dark
+    assert (depth[bright] > 0).mean() > 0.95  # the rest as without the rule
+    rel = np.abs(depth - depths[0])[bright & (depth > 0)] / depths[0][bright & (depth > 0)]
+    assert np.median(rel) < 0.003
+
+
 def test_consistency_filter_drops_depths_the_neighbours_contradict(plane_rig):
     views, depths = plane_rig
     corrupted = [d.copy() for d in depths]
