@@ -88,6 +88,11 @@ class MeshCaster:
             normal = g
         return {"pix": pix, "t": t[pix], "prim": prim, "uv": uv.astype(np.float32), "normal": normal, "geom": g}
 
+    def side(self, prim: np.ndarray, geom: np.ndarray) -> np.ndarray:
+        """Which side of the cloth a hit shows: 0 where `geom` (the face normal turned towards
+        the camera, as `cast_hits` gives it) is the face's own normal, 1 where it is flipped."""
+        return (np.sum(geom * self.face_normals[prim], axis=1) < 0).astype(np.int64)
+
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
         """Per ray: `hit`, `t` (0 on a miss), and at hits the smooth `normal` and face normal
         `geom` of `cast_hits`; zeros on a miss."""

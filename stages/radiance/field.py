@@ -209,12 +209,7 @@ class GarmentField(nn.Module):
         k = self.indirect_ray.weight.shape[1] - sh.shape[1]
         per_ray = surf["ray_code"] + F.linear(sh.to(surf["ray_code"].dtype), self.indirect_ray.weight[:, k:])
         per_light = self.indirect_light(torch.cat([local_l, torch.log(dist.clamp(min=1e-3))[..., None]], dim=-1))
-        if torch.is_grad_enabled():
-            pre = self.indirect(per_ray[:, None, :] + per_light)
-        else:  # rendering: the (R, L, hidden) activations in place (the frame's largest tensors)
-            lin = self.indirect[1]
-            pre = F.linear(per_light.add_(per_ray[:, None, :]).relu_(), lin.weight, lin.bias)
-        indirect = F.softplus(pre) * irr
+        indirect = F.softplus(self.indirect(per_ray[:, None, :] + per_light)) * irr
         scale = torch.exp(self.log_exposure) * march["acc"][:, None, None]
         total = scale * (direct + surf["gamma"][:, None, None] * indirect)
         return {"direct": direct, "indirect": indirect, "total": total}

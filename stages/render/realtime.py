@@ -82,10 +82,6 @@ class TexelShadows:
         self._cache: dict = {}
         self._seen: set = set()
 
-    def side(self, prim: np.ndarray, geom: np.ndarray) -> np.ndarray:
-        """0 where the camera sees the side the mesh's normals point to, else 1."""
-        return (np.sum(geom * self.caster.face_normals[prim], axis=1) < 0).astype(np.int64)
-
     def lookup(self, keys: list, pos: np.ndarray, is_point: np.ndarray, need: set) -> dict:
         """light key → (2, T) visibility, for the keys in `need` that held still since the last
         call (every key with `hold_frames=0`) or are cached; `keys` are all the lights on now
@@ -171,11 +167,10 @@ class GeometryPass:
                     "dirs": torch.from_numpy(d.astype(np.float32)),
                     "t_hit": torch.from_numpy(hits["t"].astype(np.float32)),
                     "normals": torch.from_numpy(hits["normal"].astype(np.float32)),
-                    "geom": torch.from_numpy(hits["geom"].astype(np.float32)),
                     "prim": torch.from_numpy(hits["prim"]), "uv": torch.from_numpy(hits["uv"])}
             if self.texture is not None:
                 rays["texel_ids"], rays["texel_w"] = self.texture.lookup(rays["prim"], rays["uv"])
-                rays["side"] = hits["side"] = torch.from_numpy(self.texel_shadows.side(hits["prim"], hits["geom"]))
+                rays["side"] = hits["side"] = torch.from_numpy(self.caster.side(hits["prim"], hits["geom"]))
             if self.need_near_far:
                 near, far = self.caster.near_far(o, d, self.bbox_margin)
                 rays["near"], rays["far"] = torch.from_numpy(near.astype(np.float32)), torch.from_numpy(far.astype(np.float32))

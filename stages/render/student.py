@@ -200,15 +200,11 @@ class BakedStudent:
             student._baked = cached
         return cached[1]
 
-    def to(self, device) -> BakedStudent:
-        self.table = self.table.to(device)
-        self.texture.lattice = self.texture.lattice.to(device)
-        return self
-
     def surface(self, rays: dict, model) -> tuple[dict, dict]:
-        """(march, surf) of the hits in `rays` (`prim`, `uv`, `t_hit`, `geom`: the face normal
-        turned towards the camera), as the full field's `march` and `surface` would give them;
-        `texel_ids`, `texel_w` and `side` when the geometry pass made them."""
+        """(march, surf) of the hits in `rays` (`prim`, `uv`, `t_hit`, and `side`: 0 where the
+        camera sees the side the mesh's normals point to, `MeshCaster.side`), as the full field's
+        `march` and `surface` would give them; `texel_ids`, `texel_w` when the geometry pass
+        looked them up."""
         if "texel_ids" in rays:  # the geometry pass looked them up already
             ids, w = rays["texel_ids"], rays["texel_w"]
         else:
@@ -225,9 +221,7 @@ class BakedStudent:
         march = {"acc": vals.pop("acc")[:, 0], "depth": rays["t_hit"] + vals.pop("offset")[:, 0]}
         vals["gamma"] = vals["gamma"][:, 0]
         front, back = vals.pop("normal_front"), vals.pop("normal_back")
-        # the side of the cloth the camera sees: where the turned face normal agrees with the
-        # front (mesh-oriented) shading normal
-        seen_front = (front * rays["geom"]).sum(1, keepdim=True) > 0 if "side" not in rays else (rays["side"] == 0)[:, None]
+        seen_front = (rays["side"] == 0)[:, None]
         n = torch.nn.functional.normalize(torch.where(seen_front, front, back), dim=-1)
         t, b = tangent_frame(n)
         return march, {**vals, "normal": n, "tangent": t, "bitangent": b}

@@ -76,7 +76,8 @@ def _rays_at(V, F, prim, uv, below=False):
     t = np.linalg.norm(d, axis=1)
     f = lambda x: torch.tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
     up = f(np.tile([0.0, 0, -1.0 if below else 1.0], (len(t), 1)))  # the sheet's normal, towards the camera
-    return {"origins": f(o), "dirs": f(d / t[:, None]), "t_hit": f(t), "normals": up, "geom": up,
+    side = torch.full((len(t),), 1 if below else 0)  # the sheet's faces point up (MeshCaster.side)
+    return {"origins": f(o), "dirs": f(d / t[:, None]), "t_hit": f(t), "normals": up, "side": side,
             "prim": torch.tensor(prim), "uv": f(uv)}
 
 
@@ -158,7 +159,7 @@ def test_texel_shadows_agree_with_shadow_rays_away_from_shadow_edges_and_pick_th
     on_sheet = np.abs(p[:, 2]) < 1e-6
     ref = caster.visibility(p, hits["geom"], light, np.array([True, True]), 1e-3)
     ids, w = texture.lookup(torch.from_numpy(hits["prim"]), torch.from_numpy(hits["uv"]))
-    side = torch.from_numpy(shadows.side(hits["prim"], hits["geom"]))
+    side = torch.from_numpy(caster.side(hits["prim"], hits["geom"]))
     got = {}
     for key in keys:
         v = torch.take(vis[key], side[:, None] * vis[key].shape[1] + ids)
