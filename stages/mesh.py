@@ -66,6 +66,11 @@ class MeshConfig:
     depth, all neighbours agreed, and the TSDF closed the neckline with a lid (on `small`: 3.8 %
     of the denim's pixels, half of its normal error). Other views fill such pixels, or the
     hole closing does (`max_hole_rel`)."""
+    hull_fill: bool = option(True)
+    """Where a view's garment pixels see no fused surface at all, fuse the visual hull's front
+    surface there, on the hull's side walls only (`mvs.hull_side_fill`), and mesh again. On
+    `small` the sequinned hem (dark, glinting, cut by the image border) matched so rarely that
+    the mesh missed about half of it: 53-62 % of the test views' sequin pixels had no mesh."""
     max_cost: float = option(0.6)
     """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
     min_consistent: int = option(2)
@@ -104,7 +109,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "3"
+    version = "4"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -154,9 +159,10 @@ class Mesh(Stage):
         ctx.say(f"visual hull: {int(hull.occupancy.sum())} voxels of {hull.voxel:.4g}, diagonal {diag:.4g}")
 
         neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
-        raw, t0 = [], time.perf_counter()
+        raw, hull_fronts, t0 = [], [], time.perf_counter()
         for i in ctx.progress(range(len(views)), total=len(views), desc="plane sweep"):
             near, far = mvs.hull_depth_bounds(views[i], hull, device=device)
+            hull_fronts.append(near)
             ok = near > 0
             near = np.where(ok, np.maximum(near - 2 * hull.voxel, 1e-6), 0).astype(np.float32)
             far = np.where(ok, np.minimum(far, near + search), 0).astype(np.float32)
@@ -188,6 +194,22 @@ class Mesh(Stage):
                                   target_faces=cfg.target_faces)
         if len(Fc) == 0:
             raise StageInputError("mesh: the fused surface is empty; too few consistent depths")
+        if cfg.hull_fill:
+            fills = [mvs.hull_side_fill(v, near, V, Fc) for v, near in zip(views, hull_fronts)]
+            n_fill = sum(int((f > 0).sum()) for f in fills)
+            if n_fill:
+                ctx.say(f"hull fill: {n_fill / max(masked, 1):.1%} of garment pixels saw no fused surface; "
+                        "the hull's side walls stand in there")
+                filled = [np.where(f > 0, f, d).astype(np.float32) for f, d in zip(fills, filtered)]
+                V, Fc, C = mvs.fuse_tsdf(views, filled, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
+                n_fused = len(Fc)
+                V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
+                                          max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
+                                          target_faces=cfg.target_faces)
+            else:
+                ctx.skip_substep("hull fill", "every garment pixel of every view sees the fused surface")
+        else:
+            ctx.skip_substep("hull fill", "mesh.hull_fill is off")
         Vp, Fp, Cp = mvs.decimate(V, Fc, cfg.preview_faces, C)
         ctx.say(f"TSDF voxel {voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
                 f"({time.perf_counter() - t0:.1f} s)")

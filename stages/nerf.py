@@ -67,8 +67,13 @@ class NerfConfig:
     """Side of the pixel patches a batch is made of (1 = independent rays; no texture term)."""
     samples: int = option(4)
     """Samples per ray in the shell around the mesh."""
-    shell_rel: float = option(0.005)
-    """Half-width of the sampling shell around the mesh surface, as a fraction of its bounding-box diagonal."""
+    shell_rel: float = option(0.0005)
+    """Half-width of the sampling shell around the mesh surface, as a fraction of its bounding-box
+    diagonal. The shell starts opaque and the field keeps nearly all the weight on its front
+    sample, so the texture is read that far in front of the surface, where two views of one
+    cloth point disagree by half-width × the angle between them. On `small` (diagonal 1.64 m,
+    2.5 mm pixels): 0.005 (±8 mm) gave 27.35 dB / SSIM 0.774, 0.0005 (±0.8 mm) 28.07 / 0.832;
+    0.00005 was no better than 0.0005 (600 steps: 27.67 against 27.68 dB)."""
     mesh_guided: bool = option(True)
     """Sample near the mesh surface (off: `uniform_samples` over the bounding-box interval; the ablation)."""
     uniform_samples: int = option(48)
@@ -123,6 +128,12 @@ class NerfConfig:
     """Weight of temporal smoothness of the indirect response along the dynamic sequence's lights."""
     w_assign_entropy: float = option(1e-3)
     """Weight of the material-assignment entropy (pushes each point towards one material)."""
+    normal_smoothing: int = option(10)
+    """Rounds of neighbour averaging of the mesh's vertex normals, the base of the shading normal
+    and the side shadow rays are judged by (stored in the checkpoint: the render and evaluate
+    stages shade with the same normals). The TSDF mesh is bumpy at its triangles' scale; on
+    `small` (600 steps) 0 rounds gave 27.55 dB / SSIM 0.831, 3 gave 27.94 / 0.853, 10 gave
+    28.00 / 0.854; at the default 1500 steps 10 rounds gave 28.51 / 0.872."""
     shadow_offset_rel: float = option(0.002)
     """Shadow rays start this far off the surface (fraction of the bounding-box diagonal)."""
     seed: int = option(0)
@@ -185,7 +196,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "4"
+    version = "5"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -230,7 +241,7 @@ class Nerf(Stage):
         if mesh_view is None or not mesh_view.available:
             raise StageInputError("the nerf stage samples near the mesh and casts shadows against it, "
                                   f"but the mesh stage has no output ({getattr(mesh_view, 'reason', 'not run')})")
-        caster = MeshCaster.from_ply(mesh_view.artifact("mesh"))
+        caster = MeshCaster.from_ply(mesh_view.artifact("mesh"), cfg.normal_smoothing)
         diag = caster.diagonal
         half_width = cfg.shell_rel * diag
         shadow_offset = cfg.shadow_offset_rel * diag
@@ -293,7 +304,7 @@ class Nerf(Stage):
         ctx.say(f"trained {cfg.steps} steps in {train_s:.1f} s (train PSNR {last.get('train_psnr', float('nan')):.2f} dB)")
         extra = {"half_width": half_width, "samples": cfg.samples, "mesh_guided": cfg.mesh_guided,
                  "uniform_samples": cfg.uniform_samples, "shadow_offset": shadow_offset, "bbox_margin": margin,
-                 "materials": material_ids, "frame": frame}
+                 "materials": material_ids, "frame": frame, "normal_smoothing": cfg.normal_smoothing}
         model.to("cpu")
         save_model(ctx.out_dir / "model.pt", model, extra)
         s.device = "cpu" if device == "cpu" else device

@@ -119,19 +119,25 @@ class MeshCaster:
         blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(bool)
         return ~blocked.reshape(n, k)
 
-    def visibility(self, points: np.ndarray, geom: np.ndarray, light_pos: np.ndarray, is_point: np.ndarray,
+    def visibility(self, points: np.ndarray, normals: np.ndarray, light_pos: np.ndarray, is_point: np.ndarray,
                    offset: float, chunk: int = 2_000_000, nthreads: int = 0) -> np.ndarray:
         """(N, L) float 1 where light l (a position, or a direction for a distant light) reaches
-        the point on the side its normal `geom` faces, else 0. Shadow rays start `offset` off the
-        surface along `geom`; points facing away from a light cast none. Every light's rays go
-        to Embree in one call per `chunk` points."""
+        the point on the side its normal faces, else 0. Shadow rays start `offset` off the
+        surface along the normal; points facing away from a light cast none. Every light's rays
+        go to Embree in one call per `chunk` points.
+
+        Pass the smooth normal (`cast_hits`'s `normal`): a reconstructed mesh is bumpy at the
+        scale of its triangles, and at grazing light its face normals turn away from the light on
+        every other triangle, which cut jagged triangular shadows into lit cloth. On `small`
+        (test views, against the ground-truth mesh's visibility) face normals agreed on 94.6 % of
+        (pixel, light) pairs, smooth normals on 96.5 %."""
         n, nl = len(points), len(light_pos)
         is_point = np.asarray(is_point, bool)
         light_pos = np.asarray(light_pos, np.float64)
         vis = np.zeros((n, nl), np.float32)
         per = max(1, chunk // max(nl, 1))
         for a in range(0, n, per):
-            p, g = points[a:a + per], geom[a:a + per]
+            p, g = points[a:a + per], normals[a:a + per]
             d = np.empty((len(p), nl, 3))
             dist = np.empty((len(p), nl))
             if is_point.any():

@@ -563,7 +563,7 @@ def _render_test_views(ev: Evaluation, view, dynamic: list) -> dict:
         return {}
     torch.set_num_threads(max(1, ev.ctx.threads))
     model, extra = load_model(view.artifact("checkpoint"), "cpu")
-    caster = MeshCaster.from_ply(mesh.artifact("mesh"))
+    caster = MeshCaster.from_ply(mesh.artifact("mesh"), extra.get("normal_smoothing", 0))
     s = TrainSettings(samples=extra["samples"], mesh_guided=extra["mesh_guided"],
                       uniform_samples=extra["uniform_samples"], device="cpu", mixed_precision=False)
     index = json.loads(ingest.artifact("index").read_text())

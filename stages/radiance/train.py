@@ -88,7 +88,7 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
             valid[:, pcol[p]] = True
         mask = cv2.imread(str(ingest_dir / entry["mask"]), cv2.IMREAD_GRAYSCALE).reshape(-1)[pix] > 127
         points = origins[pix] + hit["t"][pix, None] * dirs[pix]
-        vis = caster.visibility(points, hit["geom"][pix], lights.pos, lights.is_point, shadow_offset)
+        vis = caster.visibility(points, hit["normal"][pix], lights.pos, lights.is_point, shadow_offset)
         near, far = caster.near_far(origins[pix], dirs[pix], bbox_margin)
         cols["origins"].append(origins[pix]); cols["dirs"].append(dirs[pix]); cols["t"].append(hit["t"][pix])
         cols["normal"].append(hit["normal"][pix]); cols["near"].append(near); cols["far"].append(far)
@@ -128,7 +128,7 @@ class TrainSettings:
     batch_rays: int = 4096
     patch: int = 4
     samples: int = 4
-    shell_rel: float = 0.005
+    shell_rel: float = 0.0005
     mesh_guided: bool = True
     uniform_samples: int = 48
     lr: float = 5e-3
@@ -362,7 +362,7 @@ def render_view(model: GarmentField, cam: dict, caster: MeshCaster, lights: Ligh
     if len(pix) == 0:
         return out.reshape(-1, h, w, 3)
     points = origins[pix] + hit["t"][pix, None] * dirs[pix]
-    vis = caster.visibility(points, hit["geom"][pix], lights.pos, lights.is_point, shadow_offset)
+    vis = caster.visibility(points, hit["normal"][pix], lights.pos, lights.is_point, shadow_offset)
     near, far = caster.near_far(origins[pix], dirs[pix], bbox_margin)
     dev = s.device
     lt = lights.torch(dev)

@@ -114,7 +114,7 @@ def _frame_of_pattern(capture, pattern: str) -> FrameLights:
 
 class Render(Stage):
     name = "render"
-    version = "2"
+    version = "3"
     upstream = ("ingest", "sfm", "mesh", "nerf")
     config_class = RenderConfig
     resources: ClassVar[dict[str, float]] = {"cpu": 1, "gpu": 1}
@@ -146,7 +146,7 @@ class Render(Stage):
         if mesh is None or not mesh.available:
             raise StageInputError(f"the mesh stage has no output ({getattr(mesh, 'reason', 'not run')})")
         model, extra = load_model(nerf.artifact("checkpoint"), device)
-        caster = MeshCaster.from_ply(mesh.artifact("mesh"))
+        caster = MeshCaster.from_ply(mesh.artifact("mesh"), extra.get("normal_smoothing", 0))
         cams_doc = posed_cameras(_Ctx(capture, upstream))
         return model, extra, caster, cams_doc
 
@@ -246,7 +246,7 @@ class Render(Stage):
             d = d[pix]
             o = o[pix]
             points = o + hits["t"][:, None] * d
-            vis = caster.visibility(points, hits["geom"], lights.pos, lights.is_point, extra["shadow_offset"])
+            vis = caster.visibility(points, hits["normal"], lights.pos, lights.is_point, extra["shadow_offset"])
             near, far = caster.near_far(o, d, extra["bbox_margin"])
             cam_cols = {"origins": o, "dirs": d, "t_hit": hits["t"], "normals": hits["normal"], "near": near, "far": far}
             for k, v in cam_cols.items():

@@ -200,7 +200,7 @@ class GeometryPass:
                 todo.append((k, key))
         if todo and len(hits["pix"]):
             idx = [k for k, _ in todo]
-            v = self.caster.visibility(hits["points"], hits["geom"], lights.pos[idx], lights.is_point[idx],
+            v = self.caster.visibility(hits["points"], hits["normal"], lights.pos[idx], lights.is_point[idx],
                                       self.shadow_offset, nthreads=self.nthreads)
             for col, (_, key) in enumerate(todo):
                 vis[key] = torch.from_numpy(np.ascontiguousarray(v[:, col]))

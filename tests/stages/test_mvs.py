@@ -239,3 +239,51 @@ def test_select_sources_prefers_nearby_views(sphere_rig):
     views, _ = sphere_rig
     picked = mvs.select_sources(views, 0, 4, target=np.zeros(3))
     assert set(picked) == {1, 11, 2, 10}
+
+
+# -- the hull fallback -------------------------------------------------------------------------
+
+
+def _plane_depth(view, normal, d):
+    """Camera z at which each pixel's ray meets the plane normal · X = d."""
+    dirs, c = rays(view)
+    return ((d - np.asarray(normal) @ c) / (dirs @ np.asarray(normal))).astype(np.float32)
+
+
+def _quad(x0, x1, z0, z1, y=0.0):
+    """A rectangle in the plane y = `y` (two triangles)."""
+    V = np.array([[x0, y, z0], [x1, y, z0], [x1, y, z1], [x0, y, z1]], float)
+    return V, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def test_hull_side_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side_wall():
+    # A camera 2 m in front of a vertical wall y = 0 (z up), looking along +y.
+    R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    hull_near = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
+    view.mask = np.ones((H, W), bool)
+    view.mask[:, :8] = False  # not garment there
+    V, F = _quad(-5.0, 5.0, 0.5, 5.0)  # the fused mesh covers the wall above z = 0.5 only
+    fill = mvs.hull_side_fill(view, hull_near, V, F)
+    dirs, c = rays(view)
+    z_world = c[2] + hull_near * dirs[..., 2]
+    inner = np.zeros((H, W), bool)
+    inner[2:-2, 10:-2] = True  # away from the image and mask edges, which the normal estimate leaves out
+    below, above = inner & view.mask & (z_world < 0.49), inner & (z_world > 0.51)
+    assert below.sum() > 500 and above.sum() > 500
+    assert np.allclose(fill[below], hull_near[below])  # missing wall: the hull's depth
+    assert (fill[above] == 0).all()  # the mesh is there: nothing added
+    assert (fill[~view.mask] == 0).all()  # not garment: nothing added
+
+
+def test_hull_side_fill_never_puts_a_lid_on_a_cap():
+    # The same camera raised and looking down at 45° onto a horizontal hull face (the cap
+    # over an opening); the fused mesh is elsewhere, so every ray misses it.
+    R, t = look_at([0.0, -2.0, 2.0], [0.0, 0.0, 0.0], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    hull_near = _plane_depth(view, [0.0, 0.0, 1.0], 0.0)
+    V, F = _quad(-1.0, 1.0, 10.0, 11.0, y=50.0)
+    assert (mvs.hull_side_fill(view, hull_near, V, F) == 0).all()
+    # Tilted to a side wall (normal 20° above horizontal), the same face is filled.
+    wall = _plane_depth(view, [0.0, np.cos(np.radians(20)), -np.sin(np.radians(20))], 0.0)
+    assert (mvs.hull_side_fill(view, np.where(wall > 0, wall, 0), V, F) > 0).mean() > 0.8

@@ -71,7 +71,7 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     ids = pattern_lights(capture, ["dyn_t000"])
     lights = LightTable.from_capture(capture, ids)
     W = pattern_matrix(capture, ["dyn_t000"], ids)
-    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply")
+    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply", extra["normal_smoothing"])
     s = TrainSettings(samples=extra["samples"])
     args = (caster, lights, W, s, extra["half_width"], extra["shadow_offset"], extra["bbox_margin"])
     image = render_view(model, cam, *args)

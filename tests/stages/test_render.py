@@ -207,7 +207,7 @@ def test_timeline_frames_match_render_view_of_the_same_patterns(tiny_capture, ti
     assert log["frames"] == 2 and len(log["frames_log"]) == 2 and all(f["frame_ms"] > 0 for f in log["frames_log"])
 
     model, extra = load_model(stage_dir(tiny_chain, "nerf") / "model.pt")
-    caster = MeshCaster.from_ply(stage_dir(tiny_chain, "mesh") / "mesh.ply")
+    caster = MeshCaster.from_ply(stage_dir(tiny_chain, "mesh") / "mesh.ply", extra["normal_smoothing"])
     cam = json.loads((stage_dir(tiny_chain, "sfm") / "cameras.json").read_text())["cameras"][cam_id]
     s = 120 / cam["width"]
     small = dict(cam, width=120, height=90, fx=cam["fx"] * s, fy=cam["fy"] * s, cx=(cam["cx"] + 0.5) * s - 0.5,
@@ -276,4 +276,6 @@ def test_render_stage_distils_benchmarks_and_previews(tiny_render, tiny_capture,
     last = cv2.imread(str(prog / f"frame_{len(log) - 1:05d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 65535
     ref = cv2.imread(str(full / "frame_00000.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 65535
     assert np.abs(last - ref).max() < 2e-5  # fully refined = the full model
-    assert np.abs(first - ref).max() > 1e-3  # while the student's (it is not a copy)
+    # while the student's is not a copy: differences well above the 16-bit step (1.5e-5) the refined
+    # frame stays within (on tiny's thin-shell field the student is within 7e-4 of the full one)
+    assert np.abs(first - ref).max() > 1e-4

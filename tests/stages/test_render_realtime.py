@@ -157,7 +157,7 @@ def test_texel_shadows_agree_with_shadow_rays_away_from_shadow_edges_and_pick_th
     hits = caster.cast_hits(o, down)
     p = o[hits["pix"]] + hits["t"][:, None] * down[hits["pix"]]
     on_sheet = np.abs(p[:, 2]) < 1e-6
-    ref = caster.visibility(p, hits["geom"], light, np.array([True, True]), 1e-3)
+    ref = caster.visibility(p, hits["normal"], light, np.array([True, True]), 1e-3)
     ids, w = texture.lookup(torch.from_numpy(hits["prim"]), torch.from_numpy(hits["uv"]))
     side = torch.from_numpy(caster.side(hits["prim"], hits["geom"]))
     got = {}
