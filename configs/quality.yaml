@@ -1,8 +1,9 @@
 # Preset "quality": values over each stage config's defaults (the defaults are the "default" preset).
 # Sections are "run" and the stage names; `pipeline config --preset quality` lists every field.
 run: {}
-# mesh on small: Chamfer 0.28 % / F-score 0.958 in 25 s; fused normals 5.41°, denim 3.05°. The finer
-# TSDF leaves larger gaps where dark print goes unmatched: max_hole_rel 0.3 left them open (denim 4.04°).
+# mesh on small (mesh v4): Chamfer 0.22 % / F-score 0.993 in 22 s; fused normals 3.69°, cotton 1.74°,
+# denim 2.99° (mesh v3: 0.28 % / 0.958, 5.41°, denim 3.05°). The finer TSDF leaves larger gaps where
+# dark print goes unmatched: max_hole_rel 0.3 left them open (mesh v3: denim 4.04°).
 mesh:
   depth_scale: 0.35
   num_depths: 64
