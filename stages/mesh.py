@@ -70,7 +70,7 @@ class MeshConfig:
     """Where a view's garment pixels see no fused surface at all, fuse the visual hull's front
     surface there, on the hull's side walls only (`mvs.hull_side_fill`), and mesh again. On
     `small` the sequinned hem (dark, glinting, cut by the image border) matched so rarely that
-    the mesh missed about half of it: 53-62 % of the test views' sequin pixels had no mesh."""
+    the mesh missed about half of it: 53-59 % of the test views' sequin pixels had no mesh."""
     max_cost: float = option(0.6)
     """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
     min_consistent: int = option(2)
@@ -124,6 +124,7 @@ class Mesh(Stage):
         import torch
 
         from . import mvs
+        from .raycast import MeshCaster
 
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
@@ -187,25 +188,27 @@ class Mesh(Stage):
 
         voxel = cfg.voxel_rel * diag
         t0 = time.perf_counter()
-        V, Fc, C = mvs.fuse_tsdf(views, filtered, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
-        n_fused = len(Fc)
-        V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
-                                  max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
-                                  target_faces=cfg.target_faces)
+
+        def fuse_and_clean(depths):
+            V, Fc, C = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
+            n = len(Fc)
+            V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
+                                      max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
+                                      target_faces=cfg.target_faces)
+            return V, Fc, C, n
+
+        V, Fc, C, n_fused = fuse_and_clean(filtered)
         if len(Fc) == 0:
             raise StageInputError("mesh: the fused surface is empty; too few consistent depths")
         if cfg.hull_fill:
-            fills = [mvs.hull_side_fill(v, near, V, Fc) for v, near in zip(views, hull_fronts)]
+            fused = MeshCaster(V, Fc)
+            fills = [mvs.hull_side_fill(v, near, fused) for v, near in zip(views, hull_fronts)]
             n_fill = sum(int((f > 0).sum()) for f in fills)
             if n_fill:
                 ctx.say(f"hull fill: {n_fill / max(masked, 1):.1%} of garment pixels saw no fused surface; "
                         "the hull's side walls stand in there")
-                filled = [np.where(f > 0, f, d).astype(np.float32) for f, d in zip(fills, filtered)]
-                V, Fc, C = mvs.fuse_tsdf(views, filled, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
-                n_fused = len(Fc)
-                V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
-                                          max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
-                                          target_faces=cfg.target_faces)
+                V, Fc, C, n_fused = fuse_and_clean([np.where(f > 0, f, d).astype(np.float32)
+                                                    for f, d in zip(fills, filtered)])
             else:
                 ctx.skip_substep("hull fill", "every garment pixel of every view sees the fused surface")
         else:

@@ -406,10 +406,10 @@ def fuse_tsdf(views: list[View], depths: list[np.ndarray], voxel: float, trunc: 
             np.asarray(mesh.vertex_colors, np.float64))
 
 
-def hull_side_fill(view: View, hull_near: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                   max_up: float = 0.5) -> np.ndarray:
+def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5) -> np.ndarray:
     """Depths (camera z; 0 elsewhere) from the visual hull's front surface `hull_near` for the
-    view's garment pixels whose ray misses the fused mesh (`vertices`, `faces`) altogether, where
+    view's garment pixels whose ray misses the fused mesh (`fused`, a `raycast.MeshCaster`
+    built once for all views) altogether, where
     the hull's surface there is a side wall: its normal's component along the world's up (+z)
     axis is under `max_up` in magnitude.
 
@@ -417,18 +417,14 @@ def hull_side_fill(view: View, hull_near: np.ndarray, vertices: np.ndarray, face
     cut by the image border. Its side walls are carved by the silhouettes of a ring of cameras
     and lie close to a convex cloth; its caps over openings (a neckline seen from above) are
     never tangent to a ring camera's rays and would close the opening with a lid."""
-    import open3d as o3d
-
     h, w = view.height, view.width
     ok = hull_near > 0
     if view.mask is not None:
         ok &= view.mask
     out = np.zeros((h, w), np.float32)
-    if not ok.any() or len(faces) == 0:
+    if not ok.any():
         return out
-    vs, us = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    rays_cam = np.stack([us, vs, np.ones_like(us)], axis=-1) @ np.linalg.inv(view.K).T  # z = 1
-    dirs = rays_cam @ view.R  # world directions (R^T applied to row vectors)
+    dirs = (view.R.T @ _pixel_rays(view, "cpu").numpy()).T.reshape(h, w, 3)  # world, camera z = 1
     # Hull normals from its depth map: cross product of the back-projected neighbours.
     pts = view.center + hull_near[..., None] * dirs
     du = np.zeros_like(pts)
@@ -445,13 +441,9 @@ def hull_side_fill(view: View, hull_near: np.ndarray, vertices: np.ndarray, face
     side = valid & (np.abs(n[..., 2]) < max_up)
     if not side.any():
         return out
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
     idx = np.nonzero(side.reshape(-1))[0]
     d = dirs.reshape(-1, 3)[idx]
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    rays = np.concatenate([np.broadcast_to(view.center, d.shape), d], axis=1).astype(np.float32)
-    miss = ~np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    miss = ~fused.cast(view.center[None], d / np.linalg.norm(d, axis=1, keepdims=True))["hit"]
     flat = out.reshape(-1)
     flat[idx[miss]] = hull_near.reshape(-1)[idx[miss]]
     return out

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from stages import mvs
+from stages.raycast import MeshCaster
 
 W, H, F = 96, 72, 90.0
 
@@ -264,7 +265,7 @@ def test_hull_side_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side
     view.mask = np.ones((H, W), bool)
     view.mask[:, :8] = False  # not garment there
     V, F = _quad(-5.0, 5.0, 0.5, 5.0)  # the fused mesh covers the wall above z = 0.5 only
-    fill = mvs.hull_side_fill(view, hull_near, V, F)
+    fill = mvs.hull_side_fill(view, hull_near, MeshCaster(V, F))
     dirs, c = rays(view)
     z_world = c[2] + hull_near * dirs[..., 2]
     inner = np.zeros((H, W), bool)
@@ -283,7 +284,7 @@ def test_hull_side_fill_never_puts_a_lid_on_a_cap():
     view = pinhole(R, t)
     hull_near = _plane_depth(view, [0.0, 0.0, 1.0], 0.0)
     V, F = _quad(-1.0, 1.0, 10.0, 11.0, y=50.0)
-    assert (mvs.hull_side_fill(view, hull_near, V, F) == 0).all()
+    assert (mvs.hull_side_fill(view, hull_near, MeshCaster(V, F)) == 0).all()
     # Tilted to a side wall (normal 20° above horizontal), the same face is filled.
     wall = _plane_depth(view, [0.0, np.cos(np.radians(20)), -np.sin(np.radians(20))], 0.0)
-    assert (mvs.hull_side_fill(view, np.where(wall > 0, wall, 0), V, F) > 0).mean() > 0.8
+    assert (mvs.hull_side_fill(view, np.where(wall > 0, wall, 0), MeshCaster(V, F)) > 0).mean() > 0.8
