@@ -70,7 +70,11 @@ class MeshConfig:
     """Where a view's garment pixels see no fused surface at all, fuse the visual hull's front
     surface there, on the hull's side walls only (`mvs.hull_side_fill`), and mesh again. On
     `small` the sequinned hem (dark, glinting, cut by the image border) matched so rarely that
-    the mesh missed about half of it: 53-59 % of the test views' sequin pixels had no mesh."""
+    the mesh missed about half of it: 53-59 % of the test views' sequin pixels had no mesh.
+    The hull stands in front of the cloth (dilated silhouettes, voxel steps), so each view's fill
+    is moved back by the median lead of the hull's side walls over the fused surface where both
+    are seen (mesh v5; on `small` Chamfer 0.23 → 0.21 %, F-score 0.992 → 0.997, the sequins'
+    median depth error in the test views 6.6-8.6 → 4.3-6.1 mm)."""
     max_cost: float = option(0.6)
     """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
     min_consistent: int = option(2)
@@ -109,7 +113,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "4"
+    version = "5"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 

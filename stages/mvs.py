@@ -443,9 +443,19 @@ def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
         return out
     idx = np.nonzero(side.reshape(-1))[0]
     d = dirs.reshape(-1, 3)[idx]
-    miss = ~fused.cast(view.center[None], d / np.linalg.norm(d, axis=1, keepdims=True))["hit"]
+    norm = np.linalg.norm(d, axis=1)
+    hit = fused.cast(view.center[None], d / norm[:, None])
+    miss = ~hit["hit"]
+    near = hull_near.reshape(-1)[idx]
+    # The hull stands in front of the cloth (dilated silhouettes, voxel steps): where a side wall
+    # pixel does see the fused surface, that surface lies a median `behind` deeper; move the fill
+    # back by as much.
+    behind = 0.0
+    if (~miss).sum() >= 20:
+        z_fused = hit["t"][~miss] / norm[~miss]
+        behind = max(float(np.median(z_fused - near[~miss])), 0.0)
     flat = out.reshape(-1)
-    flat[idx[miss]] = hull_near.reshape(-1)[idx[miss]]
+    flat[idx[miss]] = near[miss] + behind
     return out
 
 

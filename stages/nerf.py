@@ -4,7 +4,8 @@ training shot with its light-stage label.
 Design (see `field.py` for the model and `train.py` for the loop):
 - samples: a few stratified samples per ray in a thin shell (± `shell_rel` of the bounding-box
   diagonal) around the mesh stage's surface, only on rays that hit it (ray cast with open3d's
-  Embree scene); early ray termination at inference. `mesh_guided: false` samples the whole
+  Embree scene), moved along the ray by a learned displacement field (`max_displacement_rel`);
+  early ray termination at inference. `mesh_guided: false` samples the whole
   bounding-box interval instead (the ablation);
 - encoding: a multiresolution hash grid in torch (or the sinusoidal positional encoding);
   density MLP with truncated-exp activation; log-space transmittance;
@@ -128,6 +129,17 @@ class NerfConfig:
     """Weight of temporal smoothness of the indirect response along the dynamic sequence's lights."""
     w_assign_entropy: float = option(1e-3)
     """Weight of the material-assignment entropy (pushes each point towards one material)."""
+    max_displacement_rel: float = option(0.004)
+    """Largest learned correction of the mesh surface, along the surface normal, as a fraction
+    of the bounding-box diagonal (0 = off; each ray's shell centre moves by u / |n·d|). The mesh
+    is about 2 mm off the cloth, so each view read the texture at a different cloth point; a
+    wide shell does not fix that (its density fills the shell and every ray stops at its front).
+    On `small` (mesh v4): off 28.88 dB / SSIM 0.887, 0.004 29.35 / 0.905 (the test views'
+    median depth error 2.0-2.3 → 1.1-1.4 mm), 0.012 29.39 / 0.906. Without displacement on the
+    ground-truth mesh: 30.51 / 0.931."""
+    displacement_resolution: int = option(512)
+    """Finest grid resolution (cells along the bounding box) of the displacement field; on
+    `small` 1024 was no better than 512 (29.09 against 29.35 dB)."""
     normal_smoothing: int = option(10)
     """Rounds of neighbour averaging of the mesh's vertex normals, the base of the shading normal
     and the side shadow rays are judged by (stored in the checkpoint: the render and evaluate
@@ -196,7 +208,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "5"
+    version = "6"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -284,6 +296,8 @@ class Nerf(Stage):
                          max_resolution=cfg.max_resolution, frequencies=cfg.frequencies, hidden=cfg.hidden,
                          geo_features=cfg.geo_features, material_dim=cfg.material_dim, sh_degree=cfg.sh_degree,
                          density_bias=float(np.log(4.0 / (2.0 * half_width))),
+                         max_displacement=float(cfg.max_displacement_rel * caster.diagonal),
+                         displacement_resolution=cfg.displacement_resolution,
                          use_lighting=cfg.use_lighting, use_material=cfg.use_material, material_names=material_ids)
         model = GarmentField(spec, init)
         s = settings_from_config(cfg, device)

@@ -1,5 +1,9 @@
 """The relightable garment field (c, σ) = F(x, d, m, ℓ).
 
+The shell's centre is the mesh hit moved along the ray by a learned displacement u(p)/|n·d|
+(a coarse hash grid over the mesh points, zero at the start): the mesh is a few millimetres
+off the cloth, and without it every view would read the texture at a different cloth point.
+
 Per sample x (a few per ray, in a shell around the mesh): encoding (hash grid or sinusoidal) →
 density MLP → σ = trunc_exp(raw) and a geometry/texture feature h. Features are composited
 along the ray with the volume-rendering weights (deferred shading: the heads then run once per
@@ -54,6 +58,10 @@ class FieldSpec:
     max_normal_tilt: float = 0.6
     density_bias: float = 0.0
     """Added to the raw density: its exp is the initial σ (an opaque shell from the first step)."""
+    max_displacement: float = 0.0
+    """Largest learned surface correction (world units) along the view ray; 0 = off."""
+    displacement_resolution: int = 128
+    """Finest grid resolution of the displacement field (a coarse, smooth field)."""
     use_lighting: bool = True
     use_material: bool = True
     material_names: list = field(default_factory=list)
@@ -95,6 +103,14 @@ class GarmentField(nn.Module):
         self.indirect = nn.Sequential(nn.ReLU(), nn.Linear(spec.indirect_hidden, 3))
         self.unlit = nn.Sequential(nn.Linear(g + dm + sh, hdim), nn.ReLU(), nn.Linear(hdim, 3))
         self.log_exposure = nn.Parameter(torch.zeros(()))
+        if spec.max_displacement > 0:
+            # The mesh is a few mm off the cloth: each view then reads the texture at a different
+            # cloth point. A smooth scalar field u(p) moves the sampled surface u/|n·d| along
+            # every ray (u > 0: behind the mesh), learned from multi-view consistency.
+            self.disp_encoder = HashGrid(6, 2, 15, 16, spec.displacement_resolution)
+            self.disp_head = nn.Linear(self.disp_encoder.out_dim, 1)
+            with torch.no_grad():
+                self.disp_head.bias.zero_()
         with torch.no_grad():
             bias = self.appearance[-1].bias
             bias.zero_()
@@ -117,7 +133,8 @@ class GarmentField(nn.Module):
         """Samples, densities and composited features of a batch of rays."""
         o, d = rays["origins"], rays["dirs"]
         if mesh_guided:
-            t, delta = shell_samples(rays["t_hit"], n_samples, half_width, jitter, generator)
+            t_surf = rays["t_hit"] + self.displacement(rays)
+            t, delta = shell_samples(t_surf, n_samples, half_width, jitter, generator)
         else:
             t, delta = interval_samples(rays["near"], rays["far"], n_samples, jitter, generator)
         r, n = t.shape
@@ -130,6 +147,15 @@ class GarmentField(nn.Module):
         t_bar = (weights * t).sum(-1)
         return {"weights": weights, "acc": acc, "h": h_bar / acc[:, None].clamp(min=1e-4),
                 "depth": t_bar / acc.clamp(min=1e-4), "t": t}
+
+    def displacement(self, rays: dict) -> torch.Tensor:
+        """Per ray, the learned shift (R,) of the surface along the ray from the mesh hit."""
+        if self.spec.max_displacement <= 0:
+            return torch.zeros_like(rays["t_hit"])
+        p = rays["origins"] + rays["t_hit"][:, None] * rays["dirs"]
+        u = self.spec.max_displacement * torch.tanh(self.disp_head(self.disp_encoder((p - self.bbox_min) / self.bbox_size)))[:, 0]
+        cos = (rays["normals"] * rays["dirs"]).sum(-1).abs().clamp(min=0.3)
+        return u / cos
 
     def _march_early(self, o, d, t, delta, eps):
         """Inference: samples are evaluated front to back only on rays whose transmittance is

@@ -288,3 +288,24 @@ def test_hull_side_fill_never_puts_a_lid_on_a_cap():
     # Tilted to a side wall (normal 20° above horizontal), the same face is filled.
     wall = _plane_depth(view, [0.0, np.cos(np.radians(20)), -np.sin(np.radians(20))], 0.0)
     assert (mvs.hull_side_fill(view, np.where(wall > 0, wall, 0), MeshCaster(V, F)) > 0).mean() > 0.8
+
+
+def test_hull_side_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_surface():
+    # The hull's wall stands 10 mm in front of the cloth (y = -0.01 against y = 0); the fused
+    # mesh covers the wall above z = 0.5. Below it the fill takes the hull's depth plus the lead
+    # measured above, which is exactly 10 mm of camera z for a camera looking along +y.
+    R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    hull_near = _plane_depth(view, [0.0, 1.0, 0.0], -0.01)
+    view.mask = np.ones((H, W), bool)
+    V, F = _quad(-5.0, 5.0, 0.5, 5.0)
+    fill = mvs.hull_side_fill(view, hull_near, MeshCaster(V, F))
+    dirs, c = rays(view)
+    z_world = c[2] + hull_near * dirs[..., 2]
+    inner = np.zeros((H, W), bool)
+    inner[2:-2, 2:-2] = True
+    below = inner & (z_world < 0.49)
+    assert below.sum() > 500
+    assert np.allclose(fill[below], hull_near[below] + 0.01, atol=1e-4)
+    truth = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
+    assert np.abs(fill[below] - truth[below]).max() < 1e-4

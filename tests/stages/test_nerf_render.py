@@ -168,3 +168,55 @@ def test_pattern_colours_einsum():
     W = torch.rand(3, 2, 3)
     out = pattern_colours(resp, W)
     assert torch.allclose(out[:, 1], W[1, 0] * resp[:, 0] + W[1, 1] * resp[:, 1])
+
+
+def _flat_rays(n_rays=256, seed=0):
+    """Rays from above onto the plane z = 0 at up to ~35° incidence, normals +z."""
+    g = torch.Generator().manual_seed(seed)
+    target = torch.rand(n_rays, 3, generator=g) * 1.0 - 0.5
+    target[:, 2] = 0.0
+    o = torch.tensor([[0.0, 0.0, 1.0]]).expand(n_rays, 3).contiguous()
+    d = torch.nn.functional.normalize(target - o, dim=-1)
+    t_hit = (target - o).norm(dim=-1)
+    return {"origins": o, "dirs": d, "t_hit": t_hit, "normals": torch.tensor([[0.0, 0.0, 1.0]]).expand(n_rays, 3),
+            "near": t_hit - 0.5, "far": t_hit + 0.5}
+
+
+def test_displacement_is_off_by_default_and_bounded_when_on():
+    rays = _flat_rays()
+    off = GarmentField(FieldSpec(bbox_min=[-1, -1, -1], bbox_max=[1, 1, 1], levels=4, log2_table=10,
+                                 base_resolution=4, max_resolution=32, hidden=16))
+    assert not hasattr(off, "disp_encoder") and torch.equal(off.displacement(rays), torch.zeros(256))
+    on = GarmentField(FieldSpec(bbox_min=[-1, -1, -1], bbox_max=[1, 1, 1], levels=4, log2_table=10,
+                                base_resolution=4, max_resolution=32, hidden=16, max_displacement=0.004,
+                                displacement_resolution=32))
+    assert on.displacement(rays).abs().max() < 1e-4  # starts at the mesh
+    with torch.no_grad():
+        for p in on.parameters():
+            p.add_(1e3 * torch.randn_like(p))  # saturate the tanh
+    rays["normals"] = torch.tensor([[1.0, 0.0, 0.0]]).expand(256, 3)  # grazing: |n·d| clamps at 0.3
+    shift = on.displacement(rays)
+    assert torch.isfinite(shift).all() and shift.abs().max() <= 0.004 / 0.3 + 1e-6
+
+
+def test_displacement_learns_a_surface_behind_the_mesh():
+    # The true surface lies 3 mm behind the mesh (the plane z = -0.003): a loss on the composited
+    # depth alone must move every ray's samples there, by 3 mm / cos(incidence) along the ray.
+    torch.manual_seed(0)
+    rays = _flat_rays()
+    model = GarmentField(FieldSpec(bbox_min=[-1, -1, -1], bbox_max=[1, 1, 1], levels=4, log2_table=10,
+                                   base_resolution=4, max_resolution=32, hidden=16, density_bias=3.0,
+                                   max_displacement=0.01, displacement_resolution=32))
+    cos = -rays["dirs"][:, 2]
+    target = rays["t_hit"] + 0.003 / cos
+    params = list(model.disp_encoder.parameters()) + list(model.disp_head.parameters())
+    opt = torch.optim.Adam(params, lr=1e-2)
+    for _ in range(300):
+        depth = model.march(rays, 4, 0.0005, jitter=False)["depth"]
+        loss = ((depth - target) ** 2).mean() / 1e-6
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        depth = model.march(rays, 4, 0.0005, jitter=False)["depth"]
+    assert (depth - target).abs().max() < 3e-4  # within 0.3 mm of the surface, from 3 mm off
