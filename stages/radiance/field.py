@@ -153,7 +153,8 @@ class GarmentField(nn.Module):
         if self.spec.max_displacement <= 0:
             return torch.zeros_like(rays["t_hit"])
         p = rays["origins"] + rays["t_hit"][:, None] * rays["dirs"]
-        u = self.spec.max_displacement * torch.tanh(self.disp_head(self.disp_encoder((p - self.bbox_min) / self.bbox_size)))[:, 0]
+        raw = self.disp_head(self.disp_encoder((p - self.bbox_min) / self.bbox_size))[:, 0]
+        u = self.spec.max_displacement * torch.tanh(raw)
         cos = (rays["normals"] * rays["dirs"]).sum(-1).abs().clamp(min=0.3)
         return u / cos
 
