@@ -416,7 +416,10 @@ def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
     The hull is a fallback where matching found no surface at all, as on a dark sequinned hem
     cut by the image border. Its side walls are carved by the silhouettes of a ring of cameras
     and lie close to a convex cloth; its caps over openings (a neckline seen from above) are
-    never tangent to a ring camera's rays and would close the opening with a lid."""
+    never tangent to a ring camera's rays and would close the opening with a lid.
+
+    The hull stands in front of the cloth, so the fill is moved back by the median lead of the
+    view's side-wall pixels that do see the fused surface (none when fewer than 20 do)."""
     h, w = view.height, view.width
     ok = hull_near > 0
     if view.mask is not None:
@@ -445,15 +448,13 @@ def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
     d = dirs.reshape(-1, 3)[idx]
     norm = np.linalg.norm(d, axis=1)
     hit = fused.cast(view.center[None], d / norm[:, None])
-    miss = ~hit["hit"]
+    seen, miss = hit["hit"], ~hit["hit"]
     near = hull_near.reshape(-1)[idx]
-    # The hull stands in front of the cloth (dilated silhouettes, voxel steps): where a side wall
-    # pixel does see the fused surface, that surface lies a median `behind` deeper; move the fill
-    # back by as much.
+    # Dilated silhouettes and voxel steps put the hull in front of the cloth: where a side-wall
+    # pixel does see the fused surface, that lies a median `behind` deeper.
     behind = 0.0
-    if (~miss).sum() >= 20:
-        z_fused = hit["t"][~miss] / norm[~miss]
-        behind = max(float(np.median(z_fused - near[~miss])), 0.0)
+    if seen.sum() >= 20:
+        behind = max(float(np.median(hit["t"][seen] / norm[seen] - near[seen])), 0.0)
     flat = out.reshape(-1)
     flat[idx[miss]] = near[miss] + behind
     return out

@@ -134,12 +134,13 @@ class NerfConfig:
     of the bounding-box diagonal (0 = off; each ray's shell centre moves by u / |n·d|). The mesh
     is about 2 mm off the cloth, so each view read the texture at a different cloth point; a
     wide shell does not fix that (its density fills the shell and every ray stops at its front).
-    On `small` (mesh v4): off 28.88 dB / SSIM 0.887, 0.004 29.35 / 0.905 (the test views'
-    median depth error 2.0-2.3 → 1.1-1.4 mm), 0.012 29.39 / 0.906. Without displacement on the
-    ground-truth mesh: 30.51 / 0.931."""
+    On `small` (mesh v4, the field learning at the hash tables' rate): off 28.88 dB / SSIM
+    0.887, 0.004 29.35 / 0.905 (the test views' median depth error 2.0-2.3 → 1.1-1.4 mm), 0.012
+    29.39 / 0.906. With mesh v5 at the MLPs' rate (`make_optimizer`), 0.004: 29.46 / 0.903
+    (seed 1: 29.76 / 0.905). Without displacement on the ground-truth mesh: 30.51 / 0.931."""
     displacement_resolution: int = option(512)
     """Finest grid resolution (cells along the bounding box) of the displacement field; on
-    `small` 1024 was no better than 512 (29.09 against 29.35 dB)."""
+    `small` (mesh v4, hash tables' rate) 1024 was no better than 512 (29.09 against 29.35 dB)."""
     normal_smoothing: int = option(10)
     """Rounds of neighbour averaging of the mesh's vertex normals, the base of the shading normal
     and the side shadow rays are judged by (stored in the checkpoint: the render and evaluate

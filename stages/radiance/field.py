@@ -59,7 +59,8 @@ class FieldSpec:
     density_bias: float = 0.0
     """Added to the raw density: its exp is the initial σ (an opaque shell from the first step)."""
     max_displacement: float = 0.0
-    """Largest learned surface correction (world units) along the view ray; 0 = off."""
+    """Largest learned surface correction u (world units) along the surface normal; 0 = off. A
+    ray's shell moves by u/|n·d|, |n·d| clamped at 0.3."""
     displacement_resolution: int = 128
     """Finest grid resolution of the displacement field (a coarse, smooth field)."""
     use_lighting: bool = True
