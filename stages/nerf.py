@@ -26,10 +26,12 @@ Design (see `field.py` for the model and `train.py` for the loop):
   interrupted run continues where it stopped; deterministic for a seed on the CPU.
 
 Evaluation (ground truth = the capture's own shots of the test cameras under test patterns,
-never trained on): `nerf.psnr`, `nerf.ssim` (linear, peak 1, over the ground-truth garment
-mask), `nerf.lpips` (ST-LPIPS, the shift-tolerant AlexNet variant, weights from the
-stlpips-pytorch wheel, see `radiance/lpips.py`; skipped with the reason when not installed), `nerf.relight_psnr` on the dynamic sequence, `nerf.flicker`, per-material PSNR
-`nerf.psnr.KIND`, and the training curve (`train_log.json`).
+never trained on): `nerf.psnr`, `nerf.ssim` (on sRGB-encoded images clipped to [0, 1], over the
+ground-truth garment mask; `nerf.psnr_linear` on linear light), `nerf.lpips` (ST-LPIPS, the
+shift-tolerant AlexNet variant, weights from the stlpips-pytorch wheel, see `radiance/lpips.py`;
+skipped with the reason when not installed), `nerf.relight_psnr` on the dynamic sequence,
+`nerf.flicker`, per-material PSNR `nerf.psnr.KIND`, the training curve and how the learned
+material assignment splits the garment (`train_log.json`).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ from .radiance.data import LightTable, pattern_lights, pattern_matrix
 from .radiance.field import FieldSpec, GarmentField
 from .radiance.metrics import Lpips, flicker, mse, psnr, ssim, to_display
 from .radiance.model_io import load_model, save_model, swap_material
-from .radiance.train import TrainSettings, build_training_set, render_view, train
+from .radiance.train import TrainSettings, build_training_set, material_usage, render_view, train
 from .raycast import MeshCaster
 
 __all__ = ["Nerf", "NerfConfig", "load_model", "save_model", "swap_material", "render_view", "GarmentField"]
@@ -141,6 +143,14 @@ class NerfConfig:
     displacement_resolution: int = option(512)
     """Finest grid resolution (cells along the bounding box) of the displacement field; on
     `small` (mesh v4, hash tables' rate) 1024 was no better than 512 (29.09 against 29.35 dB)."""
+    w_saturation: float = option(1e-3)
+    """Weight of the penalty on the appearance head's raw outputs beyond ±4 (`saturation_penalty`).
+    Without it an output can be driven far past ±4, where its sigmoid stops learning: in two of
+    six seed-0 runs on `small` with other meshes or settings, velvet's and the sequins' green
+    albedo logits ended at 5 and 16 (albedo 0.93 where the cloth is under 0.3), and velvet fell
+    to 25.4 and 26.7 dB (33-37 otherwise). With 1e-3 the run that had given 28.22 dB gave 29.36
+    (velvet 35.4); on the default mesh seed 0 / seed 1 gave 29.46 / 29.76 dB, SSIM 0.901 /
+    0.904, against 29.46 / 29.76 and 0.903 / 0.905 without."""
     normal_smoothing: int = option(10)
     """Rounds of neighbour averaging of the mesh's vertex normals, the base of the shading normal
     and the side shadow rays are judged by (stored in the checkpoint: the render and evaluate
@@ -170,7 +180,7 @@ def _device(cfg) -> str:
 def settings_from_config(cfg: NerfConfig, device: str) -> TrainSettings:
     keys = ("steps", "batch_rays", "patch", "samples", "shell_rel", "mesh_guided", "uniform_samples", "lr", "lr_grid",
             "lr_final_ratio", "loss_space", "w_opacity", "w_distortion", "w_texture", "w_normals", "w_temporal",
-            "w_assign_entropy", "seed", "checkpoint_every", "mixed_precision")
+            "w_assign_entropy", "w_saturation", "seed", "checkpoint_every", "mixed_precision")
     return TrainSettings(**{k: getattr(cfg, k) for k in keys}, device=device)
 
 
@@ -209,7 +219,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "6"
+    version = "7"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -324,7 +334,15 @@ class Nerf(Stage):
         save_model(ctx.out_dir / "model.pt", model, extra)
         s.device = "cpu" if device == "cpu" else device
         model.to(s.device)
+        usage = dict(zip(material_ids, material_usage(model, data, s, half_width)))
+        if len(usage) > 1 and cfg.use_material:
+            top = max(usage, key=usage.get)
+            if usage[top] >= 0.95:
+                # Nothing in a capture labels regions: the assignment is free and can settle on one code.
+                ctx.say(f"material assignment: code {top!r} takes {usage[top]:.1%} of the garment, so swapping "
+                        "one region's code re-dresses the whole garment or nothing")
         (ctx.out_dir / "train_log.json").write_text(json.dumps({"seconds": train_s, "prepare_seconds": prep_s,
+                                                                "material_usage": usage,
                                                                 "history": result["history"]}, indent=1))
         metrics = {"nerf.train_seconds": train_s, "nerf.prepare_seconds": prep_s, "nerf.train_rays": data.n_rays,
                    "nerf.steps": cfg.steps, "nerf.samples_per_ray": cfg.samples if cfg.mesh_guided else cfg.uniform_samples}

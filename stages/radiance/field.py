@@ -205,11 +205,15 @@ class GarmentField(nn.Module):
         out = self.appearance(torch.cat([h, m], dim=-1))
         k = h.shape[1] + m.shape[1]
         ray_code = F.linear(torch.cat([h, m], dim=-1), self.indirect_ray.weight[:, :k], self.indirect_ray.bias)
-        return {"assign": a, "m": m, "gamma": gamma,
-                "albedo": torch.sigmoid(out[:, 0:3]) * 0.95, "f0": torch.sigmoid(out[:, 3:6]),
-                "alpha_t": 0.02 + 0.98 * torch.sigmoid(out[:, 6:7]), "alpha_b": 0.02 + 0.98 * torch.sigmoid(out[:, 7:8]),
-                "sheen": torch.sigmoid(out[:, 8:11]) * 1.5, "tilt": torch.tanh(out[:, 11:13]) * self.spec.max_normal_tilt,
-                "ray_code": ray_code}
+        params = {"assign": a, "m": m, "gamma": gamma,
+                  "albedo": torch.sigmoid(out[:, 0:3]) * 0.95, "f0": torch.sigmoid(out[:, 3:6]),
+                  "alpha_t": 0.02 + 0.98 * torch.sigmoid(out[:, 6:7]),
+                  "alpha_b": 0.02 + 0.98 * torch.sigmoid(out[:, 7:8]),
+                  "sheen": torch.sigmoid(out[:, 8:11]) * 1.5,
+                  "tilt": torch.tanh(out[:, 11:13]) * self.spec.max_normal_tilt, "ray_code": ray_code}
+        if self.training:  # the saturation penalty of training reads the raw head outputs
+            params["logits"] = out
+        return params
 
     def shading_frame(self, mesh_normals: torch.Tensor, params: dict) -> dict:
         """`params` plus the shading normal (the mesh normal tilted by `tilt`) and its tangents."""

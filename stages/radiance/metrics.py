@@ -1,7 +1,8 @@
 """Image metrics: PSNR, SSIM, optional LPIPS, temporal flicker.
 
-All on linear images clipped to [0, 1] (peak 1), over the garment pixels of the ground-truth
-mask: the black stage background would otherwise inflate every figure.
+All on images clipped to [0, 1] (peak 1), over the garment pixels of the ground-truth mask: the
+black stage background would otherwise inflate every figure. The nerf stage scores sRGB-encoded
+images (`to_display`), and linear light for `nerf.psnr_linear`.
 """
 
 from __future__ import annotations

@@ -141,6 +141,9 @@ class TrainSettings:
     w_normals: float = 0.02
     w_temporal: float = 0.01
     w_assign_entropy: float = 1e-3
+    w_saturation: float = 0.0
+    """Weight of the penalty on the appearance head's raw outputs beyond ±`saturation_bound`."""
+    saturation_bound: float = 4.0
     seed: int = 0
     checkpoint_every: int = 200
     device: str = "cpu"
@@ -215,6 +218,14 @@ def srgb_tone(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x <= 0.0031308, low, torch.where(x <= 1.0, curve, 1.0 + 0.4396 * (x - 1.0)))
 
 
+def saturation_penalty(logits: torch.Tensor, bound: float) -> torch.Tensor:
+    """Mean squared excess of the appearance head's raw outputs beyond ±`bound`. A sigmoid's
+    slope past ±4 is under 0.018 (7 % of its slope at 0): a head output driven there stops
+    learning, and every point whose features map there is stuck with it."""
+    over = (logits.float().abs() - bound).clamp(min=0.0)
+    return (over * over).mean()
+
+
 def training_step(model, data: TrainData, s: TrainSettings, gen, half_width: float, lights_t: dict, weights_t):
     dev = s.device
     p = max(1, s.patch)
@@ -285,6 +296,8 @@ def training_step(model, data: TrainData, s: TrainSettings, gen, half_width: flo
     if model.spec.use_material and s.w_assign_entropy > 0:
         a = out["surf"]["assign"].float()
         losses["assign_entropy"] = s.w_assign_entropy * -(a * torch.log(a.clamp(min=1e-8))).sum(-1).mean()
+    if s.w_saturation > 0 and "logits" in out["surf"]:
+        losses["saturation"] = s.w_saturation * saturation_penalty(out["surf"]["logits"], s.saturation_bound)
     total = sum(losses.values())
     return total, losses, mse
 
@@ -349,6 +362,21 @@ def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: fl
             raise KeyboardInterrupt(f"stopped after step {done} (simulated interruption)")
     model.eval()
     return {"seconds": elapsed + time.perf_counter() - t0, "history": history, "resumed_from": start}
+
+
+@torch.no_grad()
+def material_usage(model: GarmentField, data: TrainData, s: TrainSettings, half_width: float,
+                   n_rays: int = 16384) -> list[float]:
+    """Fraction of (a seeded subsample of) the training rays whose strongest material assignment
+    is each code: how the learned assignment splits the garment into regions."""
+    model.eval()
+    ids = torch.randperm(data.n_rays, generator=torch.Generator().manual_seed(s.seed))[:n_rays]
+    rays = ray_batch(data, ids, s.device)
+    n = s.samples if s.mesh_guided else s.uniform_samples
+    march = model.march(rays, n, half_width, False, s.mesh_guided)
+    top = model.materials(march["h"])[0].argmax(-1)
+    counts = torch.bincount(top, minlength=model.spec.n_materials).float()
+    return (counts / counts.sum().clamp(min=1)).tolist()
 
 
 @torch.no_grad()

@@ -12,7 +12,7 @@ from stages.radiance.encoding import FrequencyEncoding, HashGrid, sh_encode
 from stages.radiance.field import FieldSpec, GarmentField, pattern_colours
 from stages.radiance.render import composite, composite_weights, shell_samples, trunc_exp
 from stages.radiance.shading import brdf_cos, light_geometry, tangent_frame
-from stages.radiance.train import TrainSettings, forward_rays
+from stages.radiance.train import TrainSettings, forward_rays, saturation_penalty
 
 
 def test_composite_matches_hand_computed_values():
@@ -220,3 +220,24 @@ def test_displacement_learns_a_surface_behind_the_mesh():
     with torch.no_grad():
         depth = model.march(rays, 4, 0.0005, jitter=False)["depth"]
     assert (depth - target).abs().max() < 3e-4  # within 0.3 mm of the surface, from 3 mm off
+
+
+def test_saturation_penalty_matches_hand_values_and_pushes_logits_back_inside():
+    logits = torch.tensor([[-5.0, 0.0, 4.5, 3.9]], requires_grad=True)
+    penalty = saturation_penalty(logits, 4.0)
+    assert float(penalty) == pytest.approx((1.0 ** 2 + 0.5 ** 2) / 4, abs=1e-7)
+    penalty.backward()
+    # d/dx of (|x| - 4)^2 / 4 is (|x| - 4) sign(x) / 2 outside the bound, 0 inside.
+    assert logits.grad[0].tolist() == pytest.approx([-0.5, 0.0, 0.25, 0.0], abs=1e-7)
+
+
+def test_raw_appearance_outputs_are_returned_only_while_training():
+    model = GarmentField(FieldSpec(bbox_min=[-1, -1, -1], bbox_max=[1, 1, 1], levels=4, log2_table=10,
+                                   base_resolution=4, max_resolution=32, hidden=16))
+    h = torch.randn(8, model.spec.geo_features)
+    model.train()
+    params = model.surface_params(h)
+    assert params["logits"].shape == (8, 13)
+    assert torch.allclose(params["albedo"], torch.sigmoid(params["logits"][:, 0:3]) * 0.95)
+    model.eval()
+    assert "logits" not in model.surface_params(h)

@@ -32,7 +32,7 @@ def tiny_nerf(tiny_capture, tiny_chain):
     return tiny_chain, stage_dir(tiny_chain, "nerf"), metrics
 
 
-def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
+def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     work, folder, m = tiny_nerf
     for key in ("nerf.psnr", "nerf.ssim", "nerf.relight_psnr", "nerf.flicker", "nerf.train_seconds"):
         assert m[key] is not None and np.isfinite(m[key]), key
@@ -48,6 +48,9 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf):
     log = json.loads((folder / "train_log.json").read_text())
     assert log["history"][-1]["step"] == 60
     assert all(np.isfinite(h["recon"]) for h in log["history"])  # (batch PSNR itself is too noisy to compare)
+    usage = log["material_usage"]  # how the learned assignment splits the garment over the codes
+    assert list(usage) == [mat.id for mat in load_manifest(tiny_capture).manifest.materials]
+    assert sum(usage.values()) == pytest.approx(1.0) and min(usage.values()) >= 0.0
     assert list((folder / "renders").glob("*.png"))
     assert not (work / "resume").exists() or not any((work / "resume").iterdir())  # cleaned after success
     record = json.loads((folder / "_record.json").read_text())
