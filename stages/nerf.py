@@ -147,8 +147,8 @@ class NerfConfig:
     """Weight of the penalty on the appearance head's raw outputs beyond ±4 (`saturation_penalty`).
     Without it an output can be driven far past ±4, where its sigmoid stops learning: in two of
     six seed-0 runs on `small` with other meshes or settings, velvet's and the sequins' green
-    albedo logits ended at 5 and 16 (albedo 0.93 where the cloth is under 0.3), and velvet fell
-    to 25.4 and 26.7 dB (33-37 otherwise). With 1e-3 the run that had given 28.22 dB gave 29.36
+    albedo ended at 0.87-0.95 (logits 5.4 and 15.8 in one of them) where the cloth's median is
+    0.17 and 0.03, and velvet fell to 25.4 and 26.7 dB (33-37 otherwise). With 1e-3 the run that had given 28.22 dB gave 29.36
     (velvet 35.4); on the default mesh seed 0 / seed 1 gave 29.46 / 29.76 dB, SSIM 0.901 /
     0.904, against 29.46 / 29.76 and 0.903 / 0.905 without."""
     normal_smoothing: int = option(10)
