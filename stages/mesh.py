@@ -7,11 +7,15 @@ bounds each pixel's depth search; a sweep of `num_depths` hypotheses behind the 
 surface is scored by ZNCC against `num_sources` neighbouring views; depths that neighbouring
 depth maps confirm are fused into a TSDF whose zero surface is meshed. Only observed voxels are
 meshed, so the thin two-sided cloth stays an open sheet (no Poisson closing into a blob).
+A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
+that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
+in where the second leaves pixels unseen.
 
 Outputs: `mesh.ply` (cleaned, decimated to `target_faces`, in the sfm frame: metric when sfm
 used the manifest's stage frame), `mesh_preview.ply` (`preview_faces`), `depth/CAM.npy`
 (float32 camera-z depth in sfm units at every pixel of the original, distorted image; 0 =
-invalid) and `mesh.json` (frame, units, sizes). With ground truth: `mesh.chamfer_rel`,
+invalid; the refined depths when the refinement ran) and `mesh.json` (frame, units, sizes, what
+the refinement kept). With ground truth: `mesh.chamfer_rel`,
 `mesh.fscore` (at 1 % of the ground-truth bounding-box diagonal), precision and recall, after a
 Sim3 that maps the sfm camera centres onto the true ones.
 """
@@ -75,6 +79,37 @@ class MeshConfig:
     is moved back by the median lead of the hull's side walls over the fused surface where both
     are seen (mesh v5; on `small` Chamfer 0.23 → 0.21 %, F-score 0.992 → 0.997, the sequins'
     median depth error in the test views 6.6-8.6 → 4.3-6.1 mm)."""
+    refine_scale: float = option(0.0)
+    """Resolution of a second, narrow sweep around the first mesh (fraction of the image size;
+    0, the default, turns it off). The first sweep's pixels (0.35 of the image: 7 mm on `small`)
+    alias the sequinned hem's 7 mm disc period, and the hem, matched in under half its pixels,
+    came out 4-6 mm in front of the cloth; at full resolution, searched only near the first mesh
+    (where a wrong match can be at most the search range off), the hem matches in 60-80 % of its
+    pixels. On `small` at 1.0: median depth error over the test views 2.04 → 1.24 mm (sequins
+    5.10 → 2.18 mm), Chamfer 0.21 → 0.18 %, F-score 0.997 → 0.994, 65 s more. Not the default:
+    the fused normals' denim error rose 2.69° → 6.29° (5 % of its pixels over 30° off), and the
+    field's PSNR did not move beyond its seeds' spread (see the README)."""
+    refine_ahead_rel: float = option(0.0027)
+    """Depth searched in front of the first mesh by the refinement sweep, as a fraction of the
+    visual hull's bounding-box diagonal (6 mm on `small`)."""
+    refine_behind_rel: float = option(0.0135)
+    """Depth searched behind the first mesh (30 mm on `small`): where the hull fill stands in, the
+    first mesh is up to 30-45 mm in front of the cloth (10th percentile of the hem's error)."""
+    refine_depths: int = option(37)
+    """Depth hypotheses of the refinement sweep (1 mm apart on `small`)."""
+    refine_window: int = option(11)
+    """ZNCC window of the refinement sweep, in its pixels (odd; 11 full-resolution pixels cover
+    about the 7 that the first sweep's window covers at 0.35, plus the margin a sequin needs)."""
+    refine_max_cost: float = option(1.0)
+    """Largest matching cost kept by the refinement sweep (looser than `max_cost`: a wrong match
+    is bounded by the narrow search range)."""
+    refine_min_consistent: int = option(1)
+    """Neighbouring refined depth maps that must agree with a refined depth."""
+    refine_consistency_px: float = option(1.7)
+    """Largest reprojection error (refinement pixels) of an agreeing neighbour."""
+    refine_voxel_rel: float = option(0.003)
+    """TSDF voxel edge of the refined fusion, as a fraction of the hull's diagonal (7 mm on
+    `small`; the first fusion's 11 mm voxels round the finer depths off)."""
     max_cost: float = option(0.6)
     """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
     min_consistent: int = option(2)
@@ -99,7 +134,11 @@ class MeshConfig:
     longer and stay open. On `small` (hull diagonal 2.2 m) 0.3 closes the gaps that dark print
     leaves in the front (denim 3.44° → 2.68°); 0.6 closed the neckline (denim 11.3°)."""
     target_faces: int = option(200_000)
-    """Faces of `mesh.ply` after quadric decimation (0 keeps all)."""
+    """Faces of `mesh.ply` after quadric decimation (0 keeps all). The real-time student of the
+    render stage carries a feature texture whose size follows the face count: on `small` the
+    refined mesh's 121 k faces left it 1.66 dB below the full model (target 1.5) where the
+    default mesh's 43 k faces leave it 0.56 dB; decimated to 50 k, the refined mesh's depth
+    error is unchanged (1.24 mm median over the test views)."""
     preview_faces: int = option(20_000)
     """Faces of the decimated preview mesh."""
     eval_points: int = option(100_000)
@@ -113,7 +152,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "5"
+    version = "6"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -217,6 +256,15 @@ class Mesh(Stage):
                 ctx.skip_substep("hull fill", "every garment pixel of every view sees the fused surface")
         else:
             ctx.skip_substep("hull fill", "mesh.hull_fill is off")
+        depth_views, depth_maps = views, filtered
+        refinement: dict = {"scale": cfg.refine_scale, "applied": False}
+        if cfg.refine_scale > 0:
+            refined = self._refine(ctx, cfg, ingest, index, cameras, ids, patterns, V, Fc, diag, centre, device)
+            if refined is not None:
+                V, Fc, C, n_fused, depth_views, depth_maps, stats = refined
+                refinement.update(applied=True, **stats)
+        else:
+            ctx.skip_substep("refinement sweep", "mesh.refine_scale is 0")
         Vp, Fp, Cp = mvs.decimate(V, Fc, cfg.preview_faces, C)
         ctx.say(f"TSDF voxel {voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
                 f"({time.perf_counter() - t0:.1f} s)")
@@ -225,7 +273,7 @@ class Mesh(Stage):
 
         depth_dir = ctx.out_dir / "depth"
         depth_dir.mkdir()
-        for cam_id, v, d, orig in zip(ids, views, filtered, originals):
+        for cam_id, v, d, orig in zip(ids, depth_views, depth_maps, originals):
             np.save(depth_dir / f"{cam_id}.npy", _to_original_grid(d, v, orig))
         frame = cams_doc.get("frame", {})
         metric = bool(frame.get("metric", False))
@@ -233,7 +281,8 @@ class Mesh(Stage):
                 "units": "metres" if metric else "sfm units (not metric: see sfm cameras.json frame)",
                 "cameras": ids, "matching_channels": channels, "depth": "camera z in sfm units on the original image grid; 0 = invalid",
                 "hull": {"lo": lo.tolist(), "hi": hi.tolist(), "voxel": hull.voxel},
-                "tsdf_voxel": voxel, "faces": len(Fc), "preview_faces": len(Fp), "fused_faces": n_fused}
+                "tsdf_voxel": cfg.refine_voxel_rel * diag if refinement["applied"] else voxel,
+                "refinement": refinement, "faces": len(Fc), "preview_faces": len(Fp), "fused_faces": n_fused}
         (ctx.out_dir / "mesh.json").write_text(json.dumps(info, indent=1))
         metrics: dict[str, float | int | None] = {
             "mesh.faces": len(Fc), "mesh.vertices": len(V),
@@ -263,10 +312,91 @@ class Mesh(Stage):
             problems.append(f"max_hole_rel={cfg.max_hole_rel} (at least 0)")
         if cfg.voxel_rel <= 0 or cfg.depth_range_rel <= 0:
             problems.append("voxel_rel and depth_range_rel must be positive")
+        if not 0 <= cfg.refine_scale <= 1.0:
+            problems.append(f"refine_scale={cfg.refine_scale} (0 turns it off, else up to 1)")
+        if cfg.refine_scale > 0:
+            if cfg.refine_depths < 3:
+                problems.append(f"refine_depths={cfg.refine_depths} (at least 3)")
+            if cfg.refine_window < 3 or cfg.refine_window % 2 == 0:
+                problems.append(f"refine_window={cfg.refine_window} (an odd number, at least 3)")
+            if cfg.refine_ahead_rel < 0 or cfg.refine_behind_rel < 0 or cfg.refine_ahead_rel + cfg.refine_behind_rel <= 0:
+                problems.append("refine_ahead_rel and refine_behind_rel must be at least 0, and not both 0")
+            if cfg.refine_voxel_rel <= 0:
+                problems.append(f"refine_voxel_rel={cfg.refine_voxel_rel} (positive)")
         if cfg.patterns < 0 or (cfg.patterns == 0 and not cfg.match_median):
             problems.append("match on something: match_median true or patterns at least 1")
         if problems:
             raise StageInputError("mesh config: " + "; ".join(problems) + "; fix them with --set mesh.FIELD=VALUE")
+
+    def _refine(self, ctx, cfg, ingest, index, cameras, ids, patterns, V, Fc, diag, centre, device):
+        """Sweep a narrow range around the first mesh at `refine_scale`, fuse what neighbours
+        confirm at `refine_voxel_rel`, and let the first mesh stand in where the new one leaves a
+        view's garment pixels unseen. Returns the new mesh, its fused face count, the views and
+        refined depth maps at refinement resolution, and the fractions of garment pixels kept by
+        the sweep and filled from the first mesh; None (the first mesh stays) when nothing was
+        refined."""
+        from dataclasses import replace
+
+        from . import mvs
+        from .raycast import MeshCaster
+
+        t0 = time.perf_counter()
+        fine_cfg = replace(cfg, depth_scale=cfg.refine_scale)
+        views, colours = [], []
+        for cam_id in ids:
+            v, colour, _ = self._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, fine_cfg)
+            views.append(v)
+            colours.append(colour)
+        first = MeshCaster(V, Fc)
+        priors = [mvs.mesh_depth(v, first) for v in views]
+        neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
+        ahead, behind = cfg.refine_ahead_rel * diag, cfg.refine_behind_rel * diag
+        raw = []
+        for i in ctx.progress(range(len(views)), total=len(views), desc="refinement sweep"):
+            ok = priors[i] > 0
+            near = np.where(ok, np.maximum(priors[i] - ahead, 1e-6), 0).astype(np.float32)
+            far = np.where(ok, priors[i] + behind, 0).astype(np.float32)
+            depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.refine_depths,
+                                          window=cfg.refine_window, top_k=cfg.top_k, device=device,
+                                          min_level=cfg.dark_rel * garment_level(views[i]))
+            depth[cost > cfg.refine_max_cost] = 0
+            raw.append(depth)
+        refined = mvs.consistency_filter(views, raw, neighbours, max_px=cfg.refine_consistency_px,
+                                         max_depth_rel=cfg.consistency_depth_rel, min_views=cfg.refine_min_consistent,
+                                         device=device)
+        masked = sum(int(v.mask.sum()) for v in views)
+        kept = sum(int((d > 0).sum()) for d in refined)
+        ctx.say(f"refinement sweep at {cfg.refine_scale:g} of the image size, {ahead:.3g} ahead to {behind:.3g} behind "
+                f"the first mesh: {kept / max(masked, 1):.1%} of garment pixels kept ({time.perf_counter() - t0:.1f} s)")
+        if kept == 0:
+            ctx.say("refinement sweep kept no depth; the first mesh stays")
+            return None
+        voxel = cfg.refine_voxel_rel * diag
+        max_hole = int(round(cfg.max_hole_rel / cfg.refine_voxel_rel))
+
+        def fuse_and_clean(depths):
+            V2, F2, C2 = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
+            n = len(F2)
+            V2, F2, C2 = mvs.clean_mesh(V2, F2, C2, min_component_rel=cfg.min_component_rel, max_hole_edges=max_hole,
+                                        target_faces=cfg.target_faces)
+            return V2, F2, C2, n
+
+        V2, F2, C2, n_fused = fuse_and_clean(refined)
+        if len(F2) == 0:
+            ctx.say("refined fusion is empty; the first mesh stays")
+            return None
+        # Where the refined mesh leaves a garment pixel unseen, the first mesh (with its hull fill)
+        # stands in, as the hull did for the first mesh.
+        second = MeshCaster(V2, F2)
+        fills = [np.where((p > 0) & (mvs.mesh_depth(v, second) == 0), p, 0).astype(np.float32)
+                 for v, p in zip(views, priors)]
+        n_fill = sum(int((f > 0).sum()) for f in fills)
+        if n_fill:
+            ctx.say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface; "
+                    "the first mesh stands in there")
+            V2, F2, C2, n_fused = fuse_and_clean([np.where(f > 0, f, d).astype(np.float32)
+                                                  for f, d in zip(fills, refined)])
+        return V2, F2, C2, n_fused, views, refined, {"kept": kept / max(masked, 1), "filled": n_fill / max(masked, 1)}
 
     @staticmethod
     def _patterns(index: dict, ids: list[str], held_out: set[str] = frozenset()) -> list[str]:

@@ -406,6 +406,19 @@ def fuse_tsdf(views: list[View], depths: list[np.ndarray], voxel: float, trunc: 
             np.asarray(mesh.vertex_colors, np.float64))
 
 
+def mesh_depth(view: View, caster) -> np.ndarray:
+    """Camera-z depth of a mesh (`caster`, a `raycast.MeshCaster`) at every pixel of `view`
+    (inside its mask, when it has one); 0 where the ray misses."""
+    rays = _pixel_rays(view, "cpu").numpy()
+    dirs = (view.R.T @ rays).T  # world, camera z = 1
+    norm = np.linalg.norm(dirs, axis=1)
+    hit = caster.cast(view.center[None], dirs / norm[:, None])
+    z = np.where(hit["hit"], hit["t"] / norm, 0.0).reshape(view.height, view.width).astype(np.float32)
+    if view.mask is not None:
+        z[~view.mask] = 0
+    return z
+
+
 def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5) -> np.ndarray:
     """Depths (camera z; 0 elsewhere) from the visual hull's front surface `hull_near` for the
     view's garment pixels whose ray misses the fused mesh (`fused`, a `raycast.MeshCaster`

@@ -309,3 +309,38 @@ def test_hull_side_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_sur
     assert np.allclose(fill[below], hull_near[below] + 0.01, atol=1e-4)
     truth = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
     assert np.abs(fill[below] - truth[below]).max() < 1e-4
+
+
+# -- the refinement sweep's pieces --------------------------------------------------------------
+
+
+def test_mesh_depth_is_the_camera_z_of_the_mesh_and_zero_where_rays_miss_or_outside_the_mask():
+    R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    view.mask = np.ones((H, W), bool)
+    view.mask[:, :8] = False
+    V, F = _quad(-5.0, 5.0, 0.5, 5.0)  # the wall y = 0 above z = 0.5
+    z = mvs.mesh_depth(view, MeshCaster(V, F))
+    dirs, c = rays(view)
+    truth = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
+    z_world = c[2] + truth * dirs[..., 2]
+    above, below = view.mask & (z_world > 0.51), z_world < 0.49
+    assert above.sum() > 500 and below.sum() > 500
+    assert np.allclose(z[above], truth[above], rtol=1e-5)  # camera z, not the distance along the ray
+    assert (z[below] == 0).all() and (z[~view.mask] == 0).all()
+
+
+def test_a_narrow_sweep_around_an_offset_prior_recovers_the_plane(plane_rig):
+    # The refinement sweep's set-up: a prior surface 1.5 % of the depth in front of the plane
+    # (30 mm at 2 m), searched from 1 % ahead of it to 3 % behind with 41 hypotheses (2 mm apart).
+    views, depths = plane_rig
+    prior = depths[0] * 0.985
+    depth, cost = mvs.plane_sweep(views[0], views[1:], prior * 0.99, prior * 1.03, 41, window=7, top_k=2)
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True
+    ok = inner & (depth > 0)
+    assert ok.sum() > 0.9 * inner.sum()
+    err = np.abs(depth[ok] - depths[0][ok])
+    # Measured: 0.0018 median, 0.0078 at the 95th percentile (a pixel here spans 0.022 at 2 m),
+    # against the prior's 0.03 everywhere: about the full-range sweep's accuracy (test above).
+    assert np.median(err) < 0.003 and np.percentile(err, 95) < 0.012
