@@ -8,6 +8,7 @@ mesh:
   num_depths: 24
   voxel_rel: 0.007
   hull_resolution: 96
+  refine_scale: 0  # the full-resolution refinement sweep costs about 60 s on small
 # nerf: a 2 min training budget on 2 cores: a smaller hash grid, half-size batches, fewer steps.
 # On small (nerf v6, mesh v5): 600 steps at 2 samples per ray → 28.70 dB (sRGB), SSIM 0.851 in 43 s
 # of training (default: 29.46 dB, 0.903 in 325 s). nerf v5 on mesh v4: 28.69 dB, 0.843 in 48 s.

@@ -79,16 +79,15 @@ class MeshConfig:
     is moved back by the median lead of the hull's side walls over the fused surface where both
     are seen (mesh v5; on `small` Chamfer 0.23 → 0.21 %, F-score 0.992 → 0.997, the sequins'
     median depth error in the test views 6.6-8.6 → 4.3-6.1 mm)."""
-    refine_scale: float = option(0.0)
+    refine_scale: float = option(1.0)
     """Resolution of a second, narrow sweep around the first mesh (fraction of the image size;
-    0, the default, turns it off). The first sweep's pixels (0.35 of the image: 7 mm on `small`)
-    alias the sequinned hem's 7 mm disc period, and the hem, matched in under half its pixels,
-    came out 4-6 mm in front of the cloth; at full resolution, searched only near the first mesh
-    (where a wrong match can be at most the search range off), the hem matches in 60-80 % of its
-    pixels. On `small` at 1.0: median depth error over the test views 2.04 → 1.24 mm (sequins
-    5.10 → 2.18 mm), Chamfer 0.21 → 0.18 %, F-score 0.997 → 0.994, 65 s more. Not the default:
-    the fused normals' denim error rose 2.69° → 6.29° (5 % of its pixels over 30° off), and the
-    field's PSNR did not move beyond its seeds' spread (see the README)."""
+    0 turns it off). The first sweep's pixels (0.35 of the image: 7 mm on `small`) alias the
+    sequinned hem's 7 mm disc period, and the hem, matched in under half its pixels, came out
+    4-6 mm in front of the cloth; at full resolution, searched only near the first mesh (where a
+    wrong match can be at most the search range off), most of it matches. On `small` (mesh v6
+    against v5): median depth error over the test views 2.04 → 1.16 mm (sequins 5.10 → 2.40 mm),
+    Chamfer 0.21 → 0.17 %, fused normals 3.42° → 3.40°, the field 29.46 → 29.90 dB and SSIM
+    0.901 → 0.915 (seed 1: 29.76 → 29.95 dB, 0.904 → 0.914); the stage takes 78 s instead of 20."""
     refine_ahead_rel: float = option(0.0027)
     """Depth searched in front of the first mesh by the refinement sweep, as a fraction of the
     visual hull's bounding-box diagonal (6 mm on `small`)."""
@@ -100,10 +99,12 @@ class MeshConfig:
     refine_window: int = option(11)
     """ZNCC window of the refinement sweep, in its pixels (odd; 11 full-resolution pixels cover
     about the 7 that the first sweep's window covers at 0.35, plus the margin a sequin needs)."""
-    refine_max_cost: float = option(1.0)
+    refine_max_cost: float = option(0.9)
     """Largest matching cost kept by the refinement sweep (looser than `max_cost`: a wrong match
-    is bounded by the narrow search range)."""
-    refine_min_consistent: int = option(1)
+    is bounded by the narrow search range). With 1.0 and one agreeing neighbour the hem matched
+    more (sequins 2.12 mm), but the inside of the collar seen from the upper cameras got a
+    wrong surface (8 % of its denim pixels over 30° off in normal)."""
+    refine_min_consistent: int = option(2)
     """Neighbouring refined depth maps that must agree with a refined depth."""
     refine_consistency_px: float = option(1.7)
     """Largest reprojection error (refinement pixels) of an agreeing neighbour."""
@@ -133,12 +134,12 @@ class MeshConfig:
     diagonal (in TSDF voxels: max_hole_rel / voxel_rel edges); a cloth's neckline and hem are far
     longer and stay open. On `small` (hull diagonal 2.2 m) 0.3 closes the gaps that dark print
     leaves in the front (denim 3.44° → 2.68°); 0.6 closed the neckline (denim 11.3°)."""
-    target_faces: int = option(200_000)
+    target_faces: int = option(50_000)
     """Faces of `mesh.ply` after quadric decimation (0 keeps all). The real-time student of the
     render stage carries a feature texture whose size follows the face count: on `small` the
     refined mesh's 121 k faces left it 1.66 dB below the full model (target 1.5) where the
-    default mesh's 43 k faces leave it 0.56 dB; decimated to 50 k, the refined mesh's depth
-    error is unchanged (1.24 mm median over the test views)."""
+    first mesh's 43 k faces left it 0.56 dB; decimated to 50 k, the refined mesh's depth error
+    is unchanged (1.24 mm median over the test views) and the gap is 0.6-0.7 dB."""
     preview_faces: int = option(20_000)
     """Faces of the decimated preview mesh."""
     eval_points: int = option(100_000)
@@ -388,7 +389,10 @@ class Mesh(Stage):
         # Where the refined mesh leaves a garment pixel unseen, the first mesh (with its hull fill)
         # stands in, as the hull did for the first mesh.
         second = MeshCaster(V2, F2)
-        fills = [np.where((p > 0) & (mvs.mesh_depth(v, second) == 0), p, 0).astype(np.float32)
+        # Not below the dark level, as in the sweeps: the inside of a collar seen from above is that
+        # dark, and the first mesh fused there gave it a wrong surface (normals 30° off).
+        fills = [np.where((p > 0) & (mvs.mesh_depth(v, second) == 0)
+                          & (v.image[..., 0] >= cfg.dark_rel * garment_level(v)), p, 0).astype(np.float32)
                  for v, p in zip(views, priors)]
         n_fill = sum(int((f > 0).sum()) for f in fills)
         if n_fill:

@@ -120,15 +120,16 @@ def test_matching_never_uses_test_patterns():
         Mesh._patterns(index, ["a", "b"], {"colour_2", "all_on", "olat_L00"})
 
 
-def test_the_refinement_sweep_keeps_the_tiny_mesh_accurate_and_says_what_it_kept(tiny_mesh, tiny_capture, tmp_path):
+def test_the_refinement_sweep_says_what_it_kept_and_turns_off(tiny_mesh, tiny_capture, tmp_path):
     import shutil
 
     chain, folder, default = tiny_mesh
+    info = json.loads((folder / "mesh.json").read_text())
+    assert info["refinement"]["applied"] and info["refinement"]["scale"] == 1.0
+    assert 0.3 < info["refinement"]["kept"] <= 1 and 0 <= info["refinement"]["filled"] < 0.5
     work = tmp_path / "work"
     shutil.copytree(chain, work, ignore=shutil.ignore_patterns("mesh", "normals"))
-    m = run_stages(tiny_capture, work, STAGES, "--set", "mesh.refine_scale=1.0")
-    info = json.loads((stage_dir(work, "mesh") / "mesh.json").read_text())
-    assert info["refinement"]["applied"] and 0.3 < info["refinement"]["kept"] <= 1
-    assert 0 <= info["refinement"]["filled"] < 0.5
-    assert m["mesh.chamfer_rel"] < 0.008 and m["mesh.fscore"] > 0.85
-    assert json.loads((folder / "mesh.json").read_text())["refinement"] == {"scale": 0.0, "applied": False}
+    m = run_stages(tiny_capture, work, STAGES, "--set", "mesh.refine_scale=0")
+    assert json.loads((stage_dir(work, "mesh") / "mesh.json").read_text())["refinement"] == \
+        {"scale": 0.0, "applied": False}
+    assert m["mesh.chamfer_rel"] < 0.008 and m["mesh.fscore"] > 0.85  # the first mesh alone
