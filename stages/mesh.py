@@ -267,8 +267,9 @@ class Mesh(Stage):
         else:
             ctx.skip_substep("refinement sweep", "mesh.refine_scale is 0")
         Vp, Fp, Cp = mvs.decimate(V, Fc, cfg.preview_faces, C)
-        ctx.say(f"TSDF voxel {voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
-                f"({time.perf_counter() - t0:.1f} s)")
+        final_voxel = cfg.refine_voxel_rel * diag if refinement["applied"] else voxel
+        ctx.say(f"TSDF voxel {final_voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
+                f"({time.perf_counter() - t0:.1f} s with fills{' and refinement' if refinement['applied'] else ''})")
         _write_ply(ctx.out_dir / "mesh.ply", V, Fc, C)
         _write_ply(ctx.out_dir / "mesh_preview.ply", Vp, Fp, Cp)
 
@@ -282,7 +283,7 @@ class Mesh(Stage):
                 "units": "metres" if metric else "sfm units (not metric: see sfm cameras.json frame)",
                 "cameras": ids, "matching_channels": channels, "depth": "camera z in sfm units on the original image grid; 0 = invalid",
                 "hull": {"lo": lo.tolist(), "hi": hi.tolist(), "voxel": hull.voxel},
-                "tsdf_voxel": cfg.refine_voxel_rel * diag if refinement["applied"] else voxel,
+                "tsdf_voxel": final_voxel,
                 "refinement": refinement, "faces": len(Fc), "preview_faces": len(Fp), "fused_faces": n_fused}
         (ctx.out_dir / "mesh.json").write_text(json.dumps(info, indent=1))
         metrics: dict[str, float | int | None] = {
