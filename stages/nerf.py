@@ -62,8 +62,12 @@ __all__ = ["Nerf", "NerfConfig", "load_model", "save_model", "swap_material", "r
 
 @dataclass(frozen=True)
 class NerfConfig:
-    steps: int = option(1500)
-    """Training iterations (each a batch of `batch_rays` rays, every one supervised by all its shots)."""
+    steps: int = option(2500)
+    """Training iterations (each a batch of `batch_rays` rays, every one supervised by all its shots).
+    On `small` with mesh v6 (2 cores): 2500 steps gave 29.91 / 30.09 dB, SSIM 0.925 / 0.922,
+    ST-LPIPS 0.024, relight 33.95 / 33.80 dB for seeds 0 / 1 in 478-487 s; 1500 steps gave
+    29.90 / 29.95 dB, SSIM 0.915 / 0.914 in about 300 s. On mesh v5, 2500 steps lost 1 dB on the
+    sequins (28.67 dB overall); on mesh v6 they hold (22.4-22.7 dB)."""
     batch_rays: int = option(4096)
     """Rays per iteration (in patches of `patch`×`patch` pixels)."""
     patch: int = option(4)
