@@ -93,7 +93,8 @@ class MeshConfig:
     visual hull's bounding-box diagonal (6 mm on `small`)."""
     refine_behind_rel: float = option(0.0135)
     """Depth searched behind the first mesh (30 mm on `small`): where the hull fill stands in, the
-    first mesh is up to 30-45 mm in front of the cloth (10th percentile of the hem's error)."""
+    first mesh is far in front of the cloth (the hem's 10th percentile of error, per view: 13 to
+    45 mm in front)."""
     refine_depths: int = option(37)
     """Depth hypotheses of the refinement sweep (1 mm apart on `small`)."""
     refine_window: int = option(11)
@@ -103,7 +104,7 @@ class MeshConfig:
     """Largest matching cost kept by the refinement sweep (looser than `max_cost`: a wrong match
     is bounded by the narrow search range). With 1.0 and one agreeing neighbour the hem matched
     more (sequins 2.12 mm), but the inside of the collar seen from the upper cameras got a
-    wrong surface (8 % of its denim pixels over 30° off in normal)."""
+    wrong surface (8-9 % of its denim pixels over 30° off in normal)."""
     refine_min_consistent: int = option(2)
     """Neighbouring refined depth maps that must agree with a refined depth."""
     refine_consistency_px: float = option(1.7)
@@ -189,12 +190,7 @@ class Mesh(Stage):
         patterns = self._patterns(index, ids, held_out)
         channels = (["median"] if cfg.match_median else []) + patterns[:cfg.patterns]
         ctx.say(f"{len(ids)} views, matching on {', '.join(channels)}, device {device.type}")
-        views, colours, originals = [], [], []
-        for cam_id in ctx.progress(ids, desc="undistorting"):
-            v, colour, orig = self._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, cfg)
-            views.append(v)
-            colours.append(colour)
-            originals.append(orig)
+        views, colours, originals = self._load_views(ctx, ingest, index, cameras, ids, patterns, cfg)
 
         hull = self._hull(ctx, sfm, views, cfg, device)
         lo, hi = hull.occupied_bounds()
@@ -234,12 +230,7 @@ class Mesh(Stage):
         t0 = time.perf_counter()
 
         def fuse_and_clean(depths):
-            V, Fc, C = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
-            n = len(Fc)
-            V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
-                                      max_hole_edges=int(round(cfg.max_hole_rel / cfg.voxel_rel)),
-                                      target_faces=cfg.target_faces)
-            return V, Fc, C, n
+            return self._fuse_and_clean(views, depths, colours, cfg, cfg.voxel_rel, diag)
 
         V, Fc, C, n_fused = fuse_and_clean(filtered)
         if len(Fc) == 0:
@@ -343,12 +334,8 @@ class Mesh(Stage):
         from .raycast import MeshCaster
 
         t0 = time.perf_counter()
-        fine_cfg = replace(cfg, depth_scale=cfg.refine_scale)
-        views, colours = [], []
-        for cam_id in ids:
-            v, colour, _ = self._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, fine_cfg)
-            views.append(v)
-            colours.append(colour)
+        views, colours, _ = self._load_views(ctx, ingest, index, cameras, ids, patterns,
+                                             replace(cfg, depth_scale=cfg.refine_scale))
         first = MeshCaster(V, Fc)
         priors = [mvs.mesh_depth(v, first) for v in views]
         neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
@@ -373,15 +360,9 @@ class Mesh(Stage):
         if kept == 0:
             ctx.say("refinement sweep kept no depth; the first mesh stays")
             return None
-        voxel = cfg.refine_voxel_rel * diag
-        max_hole = int(round(cfg.max_hole_rel / cfg.refine_voxel_rel))
 
         def fuse_and_clean(depths):
-            V2, F2, C2 = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
-            n = len(F2)
-            V2, F2, C2 = mvs.clean_mesh(V2, F2, C2, min_component_rel=cfg.min_component_rel, max_hole_edges=max_hole,
-                                        target_faces=cfg.target_faces)
-            return V2, F2, C2, n
+            return self._fuse_and_clean(views, depths, colours, cfg, cfg.refine_voxel_rel, diag)
 
         V2, F2, C2, n_fused = fuse_and_clean(refined)
         if len(F2) == 0:
@@ -402,6 +383,32 @@ class Mesh(Stage):
             V2, F2, C2, n_fused = fuse_and_clean([np.where(f > 0, f, d).astype(np.float32)
                                                   for f, d in zip(fills, refined)])
         return V2, F2, C2, n_fused, views, refined, {"kept": kept / max(masked, 1), "filled": n_fill / max(masked, 1)}
+
+    @classmethod
+    def _load_views(cls, ctx, ingest, index, cameras, ids, patterns, cfg):
+        """`_load_view` of every camera in `ids` at `cfg.depth_scale`: views, colours, originals."""
+        views, colours, originals = [], [], []
+        for cam_id in ctx.progress(ids, desc=f"undistorting at {cfg.depth_scale:g}"):
+            v, colour, orig = cls._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, cfg)
+            views.append(v)
+            colours.append(colour)
+            originals.append(orig)
+        return views, colours, originals
+
+    @staticmethod
+    def _fuse_and_clean(views, depths, colours, cfg, voxel_rel: float, diag: float):
+        """TSDF fusion at `voxel_rel` of the hull diagonal and pymeshlab clean-up (holes up to
+        `max_hole_rel` of the diagonal, in voxels); the mesh, its vertex colours and the face
+        count before clean-up."""
+        from . import mvs
+
+        voxel = voxel_rel * diag
+        V, Fc, C = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
+        n = len(Fc)
+        V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
+                                  max_hole_edges=int(round(cfg.max_hole_rel / voxel_rel)),
+                                  target_faces=cfg.target_faces)
+        return V, Fc, C, n
 
     @staticmethod
     def _patterns(index: dict, ids: list[str], held_out: set[str] = frozenset()) -> list[str]:

@@ -123,7 +123,7 @@ def test_matching_never_uses_test_patterns():
 def test_the_refinement_sweep_says_what_it_kept_and_turns_off(tiny_mesh, tiny_capture, tmp_path):
     import shutil
 
-    chain, folder, default = tiny_mesh
+    chain, folder, _ = tiny_mesh
     info = json.loads((folder / "mesh.json").read_text())
     assert info["refinement"]["applied"] and info["refinement"]["scale"] == 1.0
     assert 0.3 < info["refinement"]["kept"] <= 1 and 0 <= info["refinement"]["filled"] < 0.5
