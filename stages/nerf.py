@@ -161,6 +161,11 @@ class NerfConfig:
     stages shade with the same normals). The TSDF mesh is bumpy at its triangles' scale; on
     `small` (600 steps) 0 rounds gave 27.55 dB / SSIM 0.831, 3 gave 27.94 / 0.853, 10 gave
     28.00 / 0.854; at the default 1500 steps 10 rounds gave 28.51 / 0.872."""
+    edge_supersample: int = option(4)
+    """In rendering, the pixels along the mesh's silhouette are cast again on this many²
+    sub-pixel rays, and the share that hits (the pixel's coverage) scales the colour of the
+    pixel's ray: a camera pixel there blends the garment with the dark stage (0 or 1: off, a
+    pixel whose centre ray hits is all garment). Training keeps one ray per pixel centre."""
     shadow_offset_rel: float = option(0.002)
     """Shadow rays start this far off the surface (fraction of the bounding-box diagonal)."""
     seed: int = option(0)
@@ -223,7 +228,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "7"
+    version = "8"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -254,6 +259,9 @@ class Nerf(Stage):
 
         cfg: NerfConfig = ctx.config
         capture = ctx.capture
+        if not 0 <= cfg.edge_supersample <= 16:
+            raise StageInputError(f"nerf config: edge_supersample={cfg.edge_supersample} (0 or 1: off, up to 16); "
+                                  "fix it with --set nerf.edge_supersample=4")
         torch.set_num_threads(max(1, ctx.threads))
         device = _device(cfg)
         cams_doc = posed_cameras(ctx)
@@ -333,7 +341,8 @@ class Nerf(Stage):
         ctx.say(f"trained {cfg.steps} steps in {train_s:.1f} s (train PSNR {last.get('train_psnr', float('nan')):.2f} dB)")
         extra = {"half_width": half_width, "samples": cfg.samples, "mesh_guided": cfg.mesh_guided,
                  "uniform_samples": cfg.uniform_samples, "shadow_offset": shadow_offset, "bbox_margin": margin,
-                 "materials": material_ids, "frame": frame, "normal_smoothing": cfg.normal_smoothing}
+                 "materials": material_ids, "frame": frame, "normal_smoothing": cfg.normal_smoothing,
+                 "edge_supersample": cfg.edge_supersample}
         model.to("cpu")
         save_model(ctx.out_dir / "model.pt", model, extra)
         s.device = "cpu" if device == "cpu" else device
@@ -437,7 +446,8 @@ class Nerf(Stage):
             lights = LightTable.from_capture(capture, light_ids)
             W = pattern_matrix(capture, pats, light_ids)
             t0 = time.perf_counter()
-            images = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin)
+            images = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin,
+                                 edge_supersample=cfg.edge_supersample)
             t_render += time.perf_counter() - t0
             n_rendered += len(pats)
             for sh, pred in zip(eval_shots, images):
@@ -500,7 +510,9 @@ class Nerf(Stage):
         report["lpips_variant"] = lp.variant or None
         report["metric_notes"] = ("PSNR, SSIM, LPIPS and flicker on sRGB-encoded images of the linear renders "
                                   "clipped to [0, 1] (peak 1), over ground-truth garment pixels; *_linear: on the "
-                                  "linear images; SSIM: Gaussian σ=1.5 window, mean over the mask dilated by 5 px")
+                                  "linear images; SSIM: Gaussian σ=1.5 window, mean over the mask dilated by 5 px"
+                                  + (f"; silhouette pixels anti-aliased with {cfg.edge_supersample}² sub-pixel rays"
+                                     if cfg.edge_supersample > 1 else ""))
         (ctx.out_dir / "evaluation.json").write_text(json.dumps(report, indent=1))
         summary = ", ".join(f"{k.split('.', 1)[1]} {v:.3f}" for k, v in metrics.items()
                             if k in ("nerf.psnr", "nerf.ssim", "nerf.lpips", "nerf.relight_psnr") and v is not None)

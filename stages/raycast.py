@@ -11,15 +11,19 @@ from pipeline.errors import StageInputError
 from . import photometric as ps
 
 
-def camera_rays(cam: dict, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def camera_rays(cam: dict, pixels: np.ndarray | None = None,
+                offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World ray origins and unit directions through pixel centres (flat indices, row-major;
     default every pixel) of a camera in sfm's cameras.json format, through its lens distortion
-    (OpenCV: pixel (i, j) centre at x = j, y = i)."""
+    (OpenCV: pixel (i, j) centre at x = j, y = i). `offsets` (N, 2), in pixels, moves each ray
+    off its pixel's centre (x, y)."""
     w, h = int(cam["width"]), int(cam["height"])
     if pixels is None:
         pixels = np.arange(w * h)
     px = (pixels % w).astype(np.float64)
     py = (pixels // w).astype(np.float64)
+    if offsets is not None:
+        px, py = px + offsets[:, 0], py + offsets[:, 1]
     K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
     dist = np.asarray(cam.get("distortion") or [0.0] * 5, np.float64)
     if np.any(dist != 0):
@@ -34,6 +38,60 @@ def camera_rays(cam: dict, pixels: np.ndarray | None = None) -> tuple[np.ndarray
     centre = -R.T @ np.asarray(cam["t"], np.float64)
     d_world = d_cam @ R
     return np.broadcast_to(centre, d_world.shape).copy(), d_world
+
+
+def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supersample: int) -> dict:
+    """The mesh's coverage of the pixels along its silhouette, for anti-aliased edges: a camera
+    pixel integrates light over its area, so a pixel the silhouette crosses shows the garment
+    in part. Pixels within one pixel of the hit/miss boundary of the centre rays (`hit`, flat
+    bool) are cast again on a `supersample`² stratified grid; `coverage` is the share of those
+    rays that hit. `origins`, `dirs` are each pixel's representative ray: the centre ray where
+    it hits, otherwise the hitting sub-ray nearest the centre (pixels with no hit are left out)."""
+    w, h = int(cam["width"]), int(cam["height"])
+    grid = hit.reshape(h, w).astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    band = (cv2.dilate(grid, kernel) > 0) & ~(cv2.erode(grid, kernel) > 0)
+    pix = np.nonzero(band.reshape(-1))[0]
+    k = max(1, int(supersample))
+    grid_off = (np.arange(k) + 0.5) / k - 0.5
+    ox, oy = (a.reshape(-1) for a in np.meshgrid(grid_off, grid_off))
+    offsets = np.stack([np.tile(ox, len(pix)), np.tile(oy, len(pix))], axis=1)
+    o, d = camera_rays(cam, np.repeat(pix, k * k), offsets)
+    sub_hit = np.zeros(len(d), bool)
+    sub_hit[caster.cast_hits(o, d, smooth=False)["pix"]] = True
+    sub_hit = sub_hit.reshape(len(pix), k * k)
+    coverage = sub_hit.mean(axis=1)
+    keep = coverage > 0
+    # The nearest hitting sub-ray to the centre, for pixels whose centre ray misses.
+    dist = np.where(sub_hit, (ox ** 2 + oy ** 2)[None, :], np.inf)
+    nearest = np.argmin(dist, axis=1)
+    centre_hit = hit[pix]
+    rep_off = np.where(centre_hit[:, None], 0.0, np.stack([ox[nearest], oy[nearest]], axis=1))
+    pix, coverage, rep_off = pix[keep], coverage[keep], rep_off[keep]
+    origins, dirs = camera_rays(cam, pix, rep_off)
+    return {"pix": pix, "coverage": coverage.astype(np.float32), "origins": origins, "dirs": dirs}
+
+
+def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0) -> dict:
+    """The rays of a camera's pixels that see the mesh: `pix` (flat pixel indices), `origins`,
+    `dirs`, `t`, smooth `normal`, and `coverage` (the share of the pixel the mesh covers: 1 inside
+    the silhouette; along it, from `silhouette_coverage` when `edge_supersample` > 1)."""
+    origins, dirs = camera_rays(cam)
+    hit = caster.cast(origins, dirs)
+    seen = hit["hit"]
+    coverage = np.ones(len(dirs), np.float32)
+    if edge_supersample > 1:
+        edge = silhouette_coverage(cam, caster, seen, edge_supersample)
+        p = edge["pix"]
+        sub = caster.cast(edge["origins"], edge["dirs"])
+        origins[p], dirs[p] = edge["origins"], edge["dirs"]
+        hit["t"][p], hit["normal"][p] = sub["t"], sub["normal"]
+        seen = seen.copy()
+        seen[p] = sub["hit"]
+        coverage[p] = edge["coverage"]
+    pix = np.nonzero(seen)[0]
+    return {"pix": pix, "origins": origins[pix], "dirs": dirs[pix], "t": hit["t"][pix], "normal": hit["normal"][pix],
+            "coverage": coverage[pix]}
 
 
 class MeshCaster:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..raycast import MeshCaster, camera_rays
+from ..raycast import MeshCaster, view_rays
 from .data import LightTable
 from .field import GarmentField, pattern_colours
 
@@ -71,9 +71,8 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
         cam = cams_doc["cameras"][cam_id]
         entry = index["cameras"][cam_id]
         w, h = int(cam["width"]), int(cam["height"])
-        origins, dirs = camera_rays(cam)
-        hit = caster.cast(origins, dirs)
-        pix = np.nonzero(hit["hit"])[0]
+        rays = view_rays(cam, caster)
+        pix, origins, dirs = rays["pix"], rays["origins"], rays["dirs"]
         shots = np.load(ingest_dir / entry["array"], mmap_mode="r")
         targets = np.zeros((len(pix), len(train_patterns), 3), np.float16)
         valid = np.zeros((len(pix), len(train_patterns)), bool)
@@ -87,11 +86,11 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
             targets[:, pcol[p]] = (img.astype(np.float32) / 65535.0).astype(np.float16)
             valid[:, pcol[p]] = True
         mask = cv2.imread(str(ingest_dir / entry["mask"]), cv2.IMREAD_GRAYSCALE).reshape(-1)[pix] > 127
-        points = origins[pix] + hit["t"][pix, None] * dirs[pix]
-        vis = caster.visibility(points, hit["normal"][pix], lights.pos, lights.is_point, shadow_offset)
-        near, far = caster.near_far(origins[pix], dirs[pix], bbox_margin)
-        cols["origins"].append(origins[pix]); cols["dirs"].append(dirs[pix]); cols["t"].append(hit["t"][pix])
-        cols["normal"].append(hit["normal"][pix]); cols["near"].append(near); cols["far"].append(far)
+        points = origins + rays["t"][:, None] * dirs
+        vis = caster.visibility(points, rays["normal"], lights.pos, lights.is_point, shadow_offset)
+        near, far = caster.near_far(origins, dirs, bbox_margin)
+        cols["origins"].append(origins); cols["dirs"].append(dirs); cols["t"].append(rays["t"])
+        cols["normal"].append(rays["normal"]); cols["near"].append(near); cols["far"].append(far)
         cols["vis"].append(vis.astype(np.float16)); cols["targets"].append(targets); cols["valid"].append(valid)
         cols["mask"].append(mask); cols["cam"].append(np.full(len(pix), ci)); cols["pix"].append(pix)
         if normals is not None:
@@ -382,30 +381,34 @@ def material_usage(model: GarmentField, data: TrainData, s: TrainSettings, half_
 @torch.no_grad()
 def render_view(model: GarmentField, cam: dict, caster: MeshCaster, lights: LightTable, weights: np.ndarray,
                 s: TrainSettings, half_width: float, shadow_offset: float, bbox_margin: float,
-                chunk: int = 32768, code_override=None, early_stop: float = 1e-4) -> np.ndarray:
-    """Linear images (P, H, W, 3) of a camera under P patterns (weights (P, L, 3) over `lights`)."""
+                chunk: int = 32768, code_override=None, early_stop: float = 1e-4,
+                edge_supersample: int = 0) -> np.ndarray:
+    """Linear images (P, H, W, 3) of a camera under P patterns (weights (P, L, 3) over `lights`).
+    With `edge_supersample` > 1 the pixels along the mesh's silhouette are scaled by the share of
+    them the mesh covers (`raycast.silhouette_coverage`): anti-aliased edges, as a camera sees them."""
     w, h = int(cam["width"]), int(cam["height"])
-    origins, dirs = camera_rays(cam)
-    hit = caster.cast(origins, dirs)
-    pix = np.nonzero(hit["hit"])[0]
+    rays_np = view_rays(cam, caster, edge_supersample)
+    pix = rays_np["pix"]
     out = np.zeros((weights.shape[0], w * h, 3), np.float32)
     if len(pix) == 0:
         return out.reshape(-1, h, w, 3)
-    points = origins[pix] + hit["t"][pix, None] * dirs[pix]
-    vis = caster.visibility(points, hit["normal"][pix], lights.pos, lights.is_point, shadow_offset)
-    near, far = caster.near_far(origins[pix], dirs[pix], bbox_margin)
+    origins, dirs = rays_np["origins"], rays_np["dirs"]
+    points = origins + rays_np["t"][:, None] * dirs
+    vis = caster.visibility(points, rays_np["normal"], lights.pos, lights.is_point, shadow_offset)
+    near, far = caster.near_far(origins, dirs, bbox_margin)
     dev = s.device
     lt = lights.torch(dev)
     wt = torch.from_numpy(weights).to(dev)
     model.eval()
     for a in range(0, len(pix), chunk):
         sl = slice(a, a + chunk)
-        rays = {"origins": torch.from_numpy(origins[pix][sl]).float().to(dev),
-                "dirs": torch.from_numpy(dirs[pix][sl]).float().to(dev),
-                "t_hit": torch.from_numpy(hit["t"][pix][sl]).float().to(dev),
-                "normals": torch.from_numpy(hit["normal"][pix][sl]).float().to(dev),
+        rays = {"origins": torch.from_numpy(origins[sl]).float().to(dev),
+                "dirs": torch.from_numpy(dirs[sl]).float().to(dev),
+                "t_hit": torch.from_numpy(rays_np["t"][sl]).float().to(dev),
+                "normals": torch.from_numpy(rays_np["normal"][sl]).float().to(dev),
                 "near": torch.from_numpy(near[sl]).float().to(dev), "far": torch.from_numpy(far[sl]).float().to(dev)}
         res = forward_rays(model, rays, torch.from_numpy(vis[sl]).to(dev), lt, wt, s, half_width, False,
                            code_override=code_override, early_stop=early_stop)
-        out[:, pix[sl]] = res["colours"].float().cpu().numpy().transpose(1, 0, 2)
+        colours = res["colours"].float().cpu().numpy() * rays_np["coverage"][sl, None, None]
+        out[:, pix[sl]] = colours.transpose(1, 0, 2)
     return out.reshape(-1, h, w, 3)

@@ -79,6 +79,25 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     args = (caster, lights, W, s, extra["half_width"], extra["shadow_offset"], extra["bbox_margin"])
     image = render_view(model, cam, *args)
     assert image.shape == (1, 90, 120, 3) and np.isfinite(image).all() and image.max() > 0
+    # Anti-aliased silhouette: off it the pixels are unchanged; on it a pixel whose centre ray
+    # hits is the same ray's colour scaled by its coverage, and some pixels the centre ray
+    # missed now show part of the garment.
+    from stages.raycast import view_rays
+
+    edged = render_view(model, cam, *args, edge_supersample=4)
+    rays = view_rays(cam, caster, 4)
+    full = np.zeros(90 * 120, np.float32)
+    full[rays["pix"]] = rays["coverage"]
+    full = full.reshape(90, 120)
+    centre_hit = np.zeros(90 * 120, bool)
+    centre_hit[view_rays(cam, caster, 0)["pix"]] = True
+    centre_hit = centre_hit.reshape(90, 120)
+    inside = full == 1
+    assert np.allclose(edged[0][inside & centre_hit], image[0][inside & centre_hit], atol=1e-5)
+    part = (full > 0) & (full < 1) & centre_hit
+    assert part.sum() > 20
+    assert np.allclose(edged[0][part], image[0][part] * full[part][:, None], atol=1e-5)
+    assert ((full > 0) & ~centre_hit).sum() > 0 and np.isfinite(edged).all()
     codes = swap_material(model, 0, 1)
     assert torch.equal(codes[0], model.codes[1].detach())
     swapped = render_view(model, cam, *args, code_override=codes)

@@ -46,3 +46,43 @@ def test_grazing_light_on_triangle_scale_bumps_is_judged_by_the_smooth_normal():
     # a light under the sheet still lights nothing seen from above (two-sided cloth)
     below = caster.visibility(p, hits["normal"], light * np.array([1.0, 1.0, -1.0]), np.array([True]), offset)
     assert below.max() == 0.0
+
+
+def _pinhole(width=32, height=24, f=100.0):
+    """A camera at the origin looking along +z (world = camera frame)."""
+    return {"width": width, "height": height, "fx": f, "fy": f, "cx": (width - 1) / 2, "cy": (height - 1) / 2,
+            "R": np.eye(3).tolist(), "t": [0.0, 0.0, 0.0], "distortion": [0.0] * 5}
+
+
+def _half_plane_caster(cam, edge_u: float, z: float = 1.0):
+    """A square at depth z covering every pixel column left of image x = edge_u."""
+    x_edge = (edge_u - cam["cx"]) / cam["fx"] * z
+    V = np.array([[-5.0, -5.0, z], [x_edge, -5.0, z], [x_edge, 5.0, z], [-5.0, 5.0, z]])
+    return MeshCaster(V, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def test_silhouette_pixels_get_the_share_of_the_pixel_the_mesh_covers():
+    from stages.raycast import view_rays
+
+    cam = _pinhole()
+    # Edge at x = 10.7: column 10 (9.5..10.5) is covered whole, column 11 (10.5..11.5) for 0.2 of
+    # its width; 4 × 4 stratified sub-rays (x offsets ±0.125, ±0.375) see 1 of 4 columns there.
+    caster = _half_plane_caster(cam, 10.7)
+    plain = view_rays(cam, caster, 0)
+    assert set(np.unique(plain["pix"] % 32)) == set(range(11)) and np.all(plain["coverage"] == 1)
+    rays = view_rays(cam, caster, 4)
+    col = rays["pix"] % 32
+    assert set(np.unique(col)) == set(range(12))
+    assert np.all(rays["coverage"][col <= 10] == 1.0)
+    assert np.allclose(rays["coverage"][col == 11], 0.25)
+    # column 11's ray is the hitting sub-ray nearest its centre (x = 11 − 0.375), on the square
+    x_hit = rays["origins"][col == 11, 0] + rays["t"][col == 11] * rays["dirs"][col == 11, 0]
+    assert np.allclose(x_hit, (10.625 - cam["cx"]) / cam["fx"], atol=1e-5)
+    # with the edge anywhere in a pixel, the coverage is within the grid's 1/8 of the true share
+    for edge in np.linspace(10.51, 11.49, 9):
+        r = view_rays(cam, _half_plane_caster(cam, edge), 4)
+        c = r["pix"] % 32
+        share = edge - 10.5
+        got = r["coverage"][c == 11]
+        assert (len(got) == 0 and share < 0.125) or np.allclose(got, got[0]) and abs(got[0] - share) <= 0.125 + 1e-9
+        assert np.all(r["coverage"][c <= 10] == 1.0) and not np.any(c >= 12)
