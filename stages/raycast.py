@@ -45,8 +45,9 @@ def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supers
     pixel integrates light over its area, so a pixel the silhouette crosses shows the garment
     in part. Pixels within one pixel of the hit/miss boundary of the centre rays (`hit`, flat
     bool) are cast again on a `supersample`² stratified grid; `coverage` is the share of those
-    rays that hit. `origins`, `dirs` are each pixel's representative ray: the centre ray where
-    it hits, otherwise the hitting sub-ray nearest the centre (pixels with no hit are left out)."""
+    rays that hit (0 for a pixel none of them hits, even where its centre ray does: a sliver
+    thinner than the grid). `origins`, `dirs` are each pixel's representative ray: the centre ray
+    where it hits or nothing does, otherwise the hitting sub-ray nearest the centre."""
     w, h = int(cam["width"]), int(cam["height"])
     grid = hit.reshape(h, w).astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
@@ -61,13 +62,11 @@ def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supers
     sub_hit[caster.cast_hits(o, d, smooth=False)["pix"]] = True
     sub_hit = sub_hit.reshape(len(pix), k * k)
     coverage = sub_hit.mean(axis=1)
-    keep = coverage > 0
     # The nearest hitting sub-ray to the centre, for pixels whose centre ray misses.
     dist = np.where(sub_hit, (ox ** 2 + oy ** 2)[None, :], np.inf)
     nearest = np.argmin(dist, axis=1)
-    centre_hit = hit[pix]
-    rep_off = np.where(centre_hit[:, None], 0.0, np.stack([ox[nearest], oy[nearest]], axis=1))
-    pix, coverage, rep_off = pix[keep], coverage[keep], rep_off[keep]
+    use_centre = hit[pix] | (coverage == 0)
+    rep_off = np.where(use_centre[:, None], 0.0, np.stack([ox[nearest], oy[nearest]], axis=1))
     origins, dirs = camera_rays(cam, pix, rep_off)
     return {"pix": pix, "coverage": coverage.astype(np.float32), "origins": origins, "dirs": dirs}
 
@@ -87,7 +86,7 @@ def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0) -> dic
         origins[p], dirs[p] = edge["origins"], edge["dirs"]
         hit["t"][p], hit["normal"][p] = sub["t"], sub["normal"]
         seen = seen.copy()
-        seen[p] = sub["hit"]
+        seen[p] = sub["hit"] & (edge["coverage"] > 0)
         coverage[p] = edge["coverage"]
     pix = np.nonzero(seen)[0]
     return {"pix": pix, "origins": origins[pix], "dirs": dirs[pix], "t": hit["t"][pix], "normal": hit["normal"][pix],

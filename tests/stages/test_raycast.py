@@ -86,3 +86,16 @@ def test_silhouette_pixels_get_the_share_of_the_pixel_the_mesh_covers():
         got = r["coverage"][c == 11]
         assert (len(got) == 0 and share < 0.125) or np.allclose(got, got[0]) and abs(got[0] - share) <= 0.125 + 1e-9
         assert np.all(r["coverage"][c <= 10] == 1.0) and not np.any(c >= 12)
+
+
+def test_a_sliver_between_the_sub_rays_covers_nothing():
+    """A strip 0.1 px wide through column 10's centre: its centre rays hit, but none of the
+    4 × 4 sub-rays does, so with supersampling the column is not garment (coverage 0)."""
+    from stages.raycast import view_rays
+
+    cam = _pinhole()
+    x0, x1 = ((10 - 0.05 - cam["cx"]) / cam["fx"], (10 + 0.05 - cam["cx"]) / cam["fx"])
+    V = np.array([[x0, -5.0, 1.0], [x1, -5.0, 1.0], [x1, 5.0, 1.0], [x0, 5.0, 1.0]])
+    caster = MeshCaster(V, np.array([[0, 1, 2], [0, 2, 3]]))
+    assert set(np.unique(view_rays(cam, caster, 0)["pix"] % 32)) == {10}
+    assert len(view_rays(cam, caster, 4)["pix"]) == 0
