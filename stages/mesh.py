@@ -139,8 +139,10 @@ class MeshConfig:
     """Faces of `mesh.ply` after quadric decimation (0 keeps all). The real-time student of the
     render stage carries a feature texture whose size follows the face count: on `small` the
     refined mesh's 121 k faces left it 1.66 dB below the full model (target 1.5) where the
-    first mesh's 43 k faces left it 0.56 dB; decimated to 50 k, the refined mesh's depth error
-    is unchanged (1.24 mm median over the test views) and the gap is 0.6-0.7 dB."""
+    first mesh's 43 k faces left it 0.56 dB. Decimated to 50 k, that refined mesh (the first
+    draft of the refinement, with looser matching) kept its depth error (1.24 mm median over
+    the test views); with the default refinement the gap is 0.58 dB with a 1500-step field and
+    1.03 dB with the 2500-step one."""
     preview_faces: int = option(20_000)
     """Faces of the decimated preview mesh."""
     eval_points: int = option(100_000)
