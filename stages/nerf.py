@@ -31,7 +31,9 @@ ground-truth garment mask; `nerf.psnr_linear` on linear light), `nerf.lpips` (ST
 shift-tolerant AlexNet variant, weights from the stlpips-pytorch wheel, see `radiance/lpips.py`;
 skipped with the reason when not installed), `nerf.relight_psnr` on the dynamic sequence,
 `nerf.flicker`, per-material PSNR `nerf.psnr.KIND`, the training curve and how the learned
-material assignment splits the garment (`train_log.json`).
+material assignment splits the garment (`train_log.json`). The test renders integrate each pixel
+as a camera does: the mean of `pixel_supersample`² sub-pixel rays, with the silhouette's
+coverage from `edge_supersample`² rays per sub-pixel.
 """
 
 from __future__ import annotations
@@ -92,7 +94,13 @@ class NerfConfig:
     features: int = option(2)
     """Features per hash grid level."""
     log2_table: int = option(16)
-    """log2 of the hash table size per level."""
+    """log2 of the hash table size per level. On `small` the garment's surface crosses 456 k
+    cells of the 2.5 mm level and 1.47 M of the finest, so the fine levels share their 2^16 rows
+    7-22 times. 18 (the `quality` preset's) fits the cloth better but the sequins' glints worse
+    (seeds 0 / 1, against 16: 30.06 / 30.19 against 30.17 / 30.37 dB, SSIM 0.935 / 0.931 against
+    0.928 / 0.927, ST-LPIPS 0.022-0.024 against 0.026, relight +0.7 dB, denim 40.1-40.8 against
+    39.4-40.0 dB) and trains in 569 s against 488 s; 17 gave 29.74 dB, SSIM 0.927 (one ray per
+    pixel, against 30.03 / 0.926)."""
     base_resolution: int = option(16)
     """Coarsest hash grid resolution (cells along each axis of the bounding box)."""
     max_resolution: int = option(1024)
@@ -162,14 +170,23 @@ class NerfConfig:
     `small` (600 steps) 0 rounds gave 27.55 dB / SSIM 0.831, 3 gave 27.94 / 0.853, 10 gave
     28.00 / 0.854; at the default 1500 steps 10 rounds gave 28.51 / 0.872."""
     edge_supersample: int = option(4)
-    """In rendering, the pixels along the mesh's silhouette are cast again on this many²
-    sub-pixel rays, and the share that hits (the pixel's coverage) scales the colour of the
-    pixel's ray: a camera pixel there blends the garment with the dark stage (0 or 1: off, a
+    """In rendering, the pixels along the mesh's silhouette (each of their sub-pixel squares when
+    `pixel_supersample` > 1) are cast again on this many² rays, and the share that hits (the
+    coverage) scales the colour of the pixel's ray: a camera pixel there blends the garment with the dark stage (0 or 1: off, a
     pixel whose centre ray hits is all garment). On `small` (same weights, 2500 steps): seed 0
     29.91 → 29.96 dB, SSIM 0.925 → 0.926, ST-LPIPS 0.024 → 0.023, relight 33.95 → 34.05 dB; seed
     1 30.09 → 30.14 dB, 0.922 → 0.924. Training keeps one ray per pixel centre: with the same
     coverage in training, seeds 0 / 1 gave 30.10 / 29.98 dB, ST-LPIPS 0.029, relight 33.39 /
     32.99 dB."""
+    pixel_supersample: int = option(2)
+    """In rendering, each pixel is the mean of this many² rays through a stratified grid of
+    sub-pixel squares, as a camera pixel integrates the light over its area (1: one ray through
+    the pixel centre); along the silhouette each sub-pixel's coverage comes from
+    `edge_supersample`² rays over its square. Training keeps one ray per pixel centre. Costs this
+    many² times the rendering of an image (the nerf and evaluate stages' test renders; the render
+    stage's interactive path draws one ray per pixel). On `small` (seed 0, the same training): 1 → 2
+    gave 30.03 → 30.17 dB, SSIM 0.9257 → 0.9281, relight 33.71 → 33.90 dB, ST-LPIPS 0.0259 →
+    0.0262, and 96 → 343 ms per evaluation image; 3 gave the same as 2 (30.17 dB, 0.9282)."""
     shadow_offset_rel: float = option(0.002)
     """Shadow rays start this far off the surface (fraction of the bounding-box diagonal)."""
     seed: int = option(0)
@@ -232,7 +249,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "8"
+    version = "9"
     upstream = ("ingest", "sfm", "mesh", "normals")
     config_class = NerfConfig
     resources = {"cpu": 1, "gpu": 1}
@@ -266,6 +283,9 @@ class Nerf(Stage):
         if not 0 <= cfg.edge_supersample <= 16:
             raise StageInputError(f"nerf config: edge_supersample={cfg.edge_supersample} (0 or 1: off, up to 16); "
                                   "fix it with --set nerf.edge_supersample=4")
+        if not 1 <= cfg.pixel_supersample <= 8:
+            raise StageInputError(f"nerf config: pixel_supersample={cfg.pixel_supersample} (1: one ray per pixel, up "
+                                  "to 8); fix it with --set nerf.pixel_supersample=2")
         torch.set_num_threads(max(1, ctx.threads))
         device = _device(cfg)
         cams_doc = posed_cameras(ctx)
@@ -346,7 +366,7 @@ class Nerf(Stage):
         extra = {"half_width": half_width, "samples": cfg.samples, "mesh_guided": cfg.mesh_guided,
                  "uniform_samples": cfg.uniform_samples, "shadow_offset": shadow_offset, "bbox_margin": margin,
                  "materials": material_ids, "frame": frame, "normal_smoothing": cfg.normal_smoothing,
-                 "edge_supersample": cfg.edge_supersample}
+                 "edge_supersample": cfg.edge_supersample, "pixel_supersample": cfg.pixel_supersample}
         model.to("cpu")
         save_model(ctx.out_dir / "model.pt", model, extra)
         s.device = "cpu" if device == "cpu" else device
@@ -451,7 +471,7 @@ class Nerf(Stage):
             W = pattern_matrix(capture, pats, light_ids)
             t0 = time.perf_counter()
             images = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin,
-                                 edge_supersample=cfg.edge_supersample)
+                                 edge_supersample=cfg.edge_supersample, pixel_supersample=cfg.pixel_supersample)
             t_render += time.perf_counter() - t0
             n_rendered += len(pats)
             for sh, pred in zip(eval_shots, images):
@@ -515,7 +535,9 @@ class Nerf(Stage):
         report["metric_notes"] = ("PSNR, SSIM, LPIPS and flicker on sRGB-encoded images of the linear renders "
                                   "clipped to [0, 1] (peak 1), over ground-truth garment pixels; *_linear: on the "
                                   "linear images; SSIM: Gaussian σ=1.5 window, mean over the mask dilated by 5 px"
-                                  + (f"; silhouette pixels anti-aliased with {cfg.edge_supersample}² sub-pixel rays"
+                                  + (f"; each pixel the mean of {cfg.pixel_supersample}² sub-pixel rays"
+                                     if cfg.pixel_supersample > 1 else "")
+                                  + (f"; silhouette (sub-)pixels anti-aliased with {cfg.edge_supersample}² rays"
                                      if cfg.edge_supersample > 1 else ""))
         (ctx.out_dir / "evaluation.json").write_text(json.dumps(report, indent=1))
         summary = ", ".join(f"{k.split('.', 1)[1]} {v:.3f}" for k, v in metrics.items()

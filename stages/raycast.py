@@ -40,22 +40,26 @@ def camera_rays(cam: dict, pixels: np.ndarray | None = None,
     return np.broadcast_to(centre, d_world.shape).copy(), d_world
 
 
-def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supersample: int) -> dict:
+def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supersample: int,
+                        offset: tuple[float, float] = (0.0, 0.0), footprint: float = 1.0) -> dict:
     """The mesh's coverage of the pixels along its silhouette, for anti-aliased edges: a camera
     pixel integrates light over its area, so a pixel the silhouette crosses shows the garment
     in part. Pixels within one pixel of the hit/miss boundary of the centre rays (`hit`, flat
     bool) are cast again on a `supersample`² stratified grid; `coverage` is the share of those
     rays that hit (0 for a pixel none of them hits, even where its centre ray does: a sliver
     thinner than the grid). `origins`, `dirs` are each pixel's representative ray: the centre ray
-    where it hits or nothing does, otherwise the hitting sub-ray nearest the centre."""
+    where it hits or nothing does, otherwise the hitting sub-ray nearest the centre. With
+    `offset` (x, y, in pixels) and `footprint` (side, in pixels) the same is done for the
+    sub-pixel square of that side centred `offset` off each pixel's centre (`hit` then holds the
+    hits of the rays through those sub-pixel centres)."""
     w, h = int(cam["width"]), int(cam["height"])
     grid = hit.reshape(h, w).astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
     band = (cv2.dilate(grid, kernel) > 0) & ~(cv2.erode(grid, kernel) > 0)
     pix = np.nonzero(band.reshape(-1))[0]
     k = max(1, int(supersample))
-    grid_off = (np.arange(k) + 0.5) / k - 0.5
-    ox, oy = (a.reshape(-1) for a in np.meshgrid(grid_off, grid_off))
+    grid_off = ((np.arange(k) + 0.5) / k - 0.5) * footprint
+    ox, oy = (a.reshape(-1) for a in np.meshgrid(grid_off + offset[0], grid_off + offset[1]))
     offsets = np.stack([np.tile(ox, len(pix)), np.tile(oy, len(pix))], axis=1)
     o, d = camera_rays(cam, np.repeat(pix, k * k), offsets)
     sub_hit = np.zeros(len(d), bool)
@@ -63,24 +67,31 @@ def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supers
     sub_hit = sub_hit.reshape(len(pix), k * k)
     coverage = sub_hit.mean(axis=1)
     # The nearest hitting sub-ray to the centre, for pixels whose centre ray misses.
-    dist = np.where(sub_hit, (ox ** 2 + oy ** 2)[None, :], np.inf)
+    dist = np.where(sub_hit, ((ox - offset[0]) ** 2 + (oy - offset[1]) ** 2)[None, :], np.inf)
     nearest = np.argmin(dist, axis=1)
     use_centre = hit[pix] | (coverage == 0)
-    rep_off = np.where(use_centre[:, None], 0.0, np.stack([ox[nearest], oy[nearest]], axis=1))
+    rep_off = np.where(use_centre[:, None], np.asarray(offset, np.float64)[None, :],
+                       np.stack([ox[nearest], oy[nearest]], axis=1))
     origins, dirs = camera_rays(cam, pix, rep_off)
     return {"pix": pix, "coverage": coverage.astype(np.float32), "origins": origins, "dirs": dirs}
 
 
-def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0) -> dict:
+def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0,
+              offset: tuple[float, float] = (0.0, 0.0), footprint: float = 1.0) -> dict:
     """The rays of a camera's pixels that see the mesh: `pix` (flat pixel indices), `origins`,
     `dirs`, `t`, smooth `normal`, and `coverage` (the share of the pixel the mesh covers: 1 inside
-    the silhouette; along it, from `silhouette_coverage` when `edge_supersample` > 1)."""
-    origins, dirs = camera_rays(cam)
+    the silhouette; along it, from `silhouette_coverage` when `edge_supersample` > 1). With
+    `offset` and `footprint` (pixels) the rays go through the centres of the sub-pixel squares of
+    that side `offset` off the pixel centres, and `coverage` is the share of that square."""
+    n = int(cam["width"]) * int(cam["height"])
+    offset = (float(offset[0]), float(offset[1]))
+    shift = None if offset == (0.0, 0.0) else np.broadcast_to(np.asarray(offset, np.float64), (n, 2))
+    origins, dirs = camera_rays(cam, None, shift)
     hit = caster.cast(origins, dirs)
     seen = hit["hit"]
     coverage = np.ones(len(dirs), np.float32)
     if edge_supersample > 1:
-        edge = silhouette_coverage(cam, caster, seen, edge_supersample)
+        edge = silhouette_coverage(cam, caster, seen, edge_supersample, offset, footprint)
         p = edge["pix"]
         sub = caster.cast(edge["origins"], edge["dirs"])
         origins[p], dirs[p] = edge["origins"], edge["dirs"]

@@ -585,7 +585,8 @@ def _render_test_views(ev: Evaluation, view, dynamic: list) -> dict:
         ids = pattern_lights(capture, pats)
         images = render_view(model, cam, caster, LightTable.from_capture(capture, ids),
                              pattern_matrix(capture, pats, ids), s, extra["half_width"], extra["shadow_offset"],
-                             extra["bbox_margin"], edge_supersample=extra.get("edge_supersample", 0))
+                             extra["bbox_margin"], edge_supersample=extra.get("edge_supersample", 0),
+                             pixel_supersample=extra.get("pixel_supersample", 1))
         arr = np.load(ingest.dir / entry["array"], mmap_mode="r")
         mask = ev.gt.image(cam_id, "mask.png")
         if mask is None:

@@ -22,7 +22,8 @@ def load_model(path, device: str = "cpu") -> tuple[GarmentField, dict]:
 
     Returns (model in eval mode, extra) where extra holds what rendering needs besides the
     weights: `half_width` (sampling shell), `samples`, `mesh_guided`, `uniform_samples`,
-    `shadow_offset`, `bbox_margin`, `normal_smoothing` and the material ids in code order. Render
+    `shadow_offset`, `bbox_margin`, `normal_smoothing`, `edge_supersample`, `pixel_supersample`
+    (both absent from older checkpoints: 0 and 1) and the material ids in code order. Render
     a camera with `render_view(model, cam, MeshCaster.from_ply(mesh, extra["normal_smoothing"]),
     LightTable.from_capture(capture, ids),
     weights, settings, ...)`. Only tensors and plain data are read (weights_only=True)."""

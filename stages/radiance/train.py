@@ -382,12 +382,31 @@ def material_usage(model: GarmentField, data: TrainData, s: TrainSettings, half_
 def render_view(model: GarmentField, cam: dict, caster: MeshCaster, lights: LightTable, weights: np.ndarray,
                 s: TrainSettings, half_width: float, shadow_offset: float, bbox_margin: float,
                 chunk: int = 32768, code_override=None, early_stop: float = 1e-4,
-                edge_supersample: int = 0) -> np.ndarray:
+                edge_supersample: int = 0, pixel_supersample: int = 1) -> np.ndarray:
     """Linear images (P, H, W, 3) of a camera under P patterns (weights (P, L, 3) over `lights`).
-    With `edge_supersample` > 1 the pixels along the mesh's silhouette are scaled by the share of
+    With `pixel_supersample` k > 1 each pixel is the mean of k×k rays through the centres of a
+    stratified grid of sub-pixel squares (a camera pixel integrates light over its area). With
+    `edge_supersample` > 1 the (sub-)pixels along the mesh's silhouette are scaled by the share of
     them the mesh covers (`raycast.silhouette_coverage`): anti-aliased edges, as a camera sees them."""
+    k = max(1, int(pixel_supersample))
+    if k == 1:
+        return _render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk,
+                            code_override, early_stop, edge_supersample, (0.0, 0.0), 1.0)
+    grid = (np.arange(k) + 0.5) / k - 0.5
+    total = None
+    for dy in grid:
+        for dx in grid:
+            img = _render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk,
+                               code_override, early_stop, edge_supersample, (float(dx), float(dy)), 1.0 / k)
+            total = img if total is None else total + img
+    return total / (k * k)
+
+
+def _render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk, code_override,
+                 early_stop, edge_supersample, offset, footprint) -> np.ndarray:
+    """`render_view` of the rays through the sub-pixel squares of side `footprint` at `offset`."""
     w, h = int(cam["width"]), int(cam["height"])
-    rays_np = view_rays(cam, caster, edge_supersample)
+    rays_np = view_rays(cam, caster, edge_supersample, offset, footprint)
     pix = rays_np["pix"]
     out = np.zeros((weights.shape[0], w * h, 3), np.float32)
     if len(pix) == 0:

@@ -98,6 +98,15 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     assert part.sum() > 20
     assert np.allclose(edged[0][part], image[0][part] * full[part][:, None], atol=1e-5)
     assert ((full > 0) & ~centre_hit).sum() > 0 and np.isfinite(edged).all()
+    # Pixel supersampling: the mean of the rays through a 2 × 2 grid of sub-pixel centres, the
+    # same rays as those of the pixel centres of cameras whose principal point moved ∓¼ px.
+    pinhole = dict(cam, distortion=[0.0] * 5)
+    sub = render_view(model, pinhole, *args, pixel_supersample=2)
+    shifted = [render_view(model, dict(pinhole, cx=pinhole["cx"] - dx, cy=pinhole["cy"] - dy), *args)
+               for dx in (-0.25, 0.25) for dy in (-0.25, 0.25)]
+    assert np.isfinite(sub).all() and np.allclose(sub, np.mean(shifted, axis=0), atol=1e-5)
+    assert not np.allclose(sub, render_view(model, pinhole, *args), atol=1e-3)
+    assert np.isfinite(render_view(model, cam, *args, edge_supersample=4, pixel_supersample=2)).all()
     codes = swap_material(model, 0, 1)
     assert torch.equal(codes[0], model.codes[1].detach())
     swapped = render_view(model, cam, *args, code_override=codes)

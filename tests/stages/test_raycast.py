@@ -99,3 +99,35 @@ def test_a_sliver_between_the_sub_rays_covers_nothing():
     caster = MeshCaster(V, np.array([[0, 1, 2], [0, 2, 3]]))
     assert set(np.unique(view_rays(cam, caster, 0)["pix"] % 32)) == {10}
     assert len(view_rays(cam, caster, 4)["pix"]) == 0
+
+
+def test_sub_pixel_squares_cover_their_own_share_of_the_pixel():
+    """`view_rays` with an offset and a footprint: the rays go through the sub-pixel square's
+    centre, and the silhouette coverage is the share of that square. Over a 2 × 2 grid of
+    squares the mean coverage is the pixel's share to within the combined 8 × 8 grid's 1/16."""
+    from stages.raycast import view_rays
+
+    cam = _pinhole()
+    caster = _half_plane_caster(cam, 10.7)
+    # Column 11's left square spans x = 10.5..11.0: its centre (10.75) misses, and 2 of its
+    # 4 sub-ray columns (10.5625, 10.6875) hit.
+    left = view_rays(cam, caster, 4, offset=(-0.25, -0.25), footprint=0.5)
+    col = left["pix"] % 32
+    assert np.allclose(left["coverage"][col == 11], 0.5) and np.all(left["coverage"][col <= 10] == 1.0)
+    x_hit = left["origins"][col == 11, 0] + left["t"][col == 11] * left["dirs"][col == 11, 0]
+    assert np.allclose(x_hit, (10.6875 - cam["cx"]) / cam["fx"], atol=1e-5)
+    # Without edge supersampling the rays go through the squares' centres: column 10's right
+    # square is centred at 10.25 (hits), column 11's left one at 10.75 (misses).
+    right = view_rays(cam, caster, 0, offset=(0.25, 0.0), footprint=0.5)
+    x = right["origins"][:, 0] + right["t"] * right["dirs"][:, 0]
+    assert np.allclose(x, ((right["pix"] % 32) + 0.25 - cam["cx"]) / cam["fx"], atol=1e-6)
+    assert set(np.unique(right["pix"] % 32)) == set(range(11))
+    for edge in np.linspace(10.51, 11.49, 9):
+        c = _half_plane_caster(cam, edge)
+        total = 0.0
+        for dx in (-0.25, 0.25):
+            for dy in (-0.25, 0.25):
+                r = view_rays(cam, c, 4, offset=(dx, dy), footprint=0.5)
+                got = r["coverage"][(r["pix"] % 32) == 11]
+                total += float(got[0]) if len(got) else 0.0
+        assert abs(total / 4 - (edge - 10.5)) <= 1 / 16 + 1e-9
