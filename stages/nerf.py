@@ -173,11 +173,11 @@ class NerfConfig:
     """In rendering, the pixels along the mesh's silhouette (each of their sub-pixel squares when
     `pixel_supersample` > 1) are cast again on this many² rays, and the share that hits (the
     coverage) scales the colour of the pixel's ray: a camera pixel there blends the garment with
-    the dark stage (0 or 1: off, a pixel whose centre ray hits is all garment). On `small` (same weights, 2500 steps): seed 0
-    29.91 → 29.96 dB, SSIM 0.925 → 0.926, ST-LPIPS 0.024 → 0.023, relight 33.95 → 34.05 dB; seed
-    1 30.09 → 30.14 dB, 0.922 → 0.924. Training keeps one ray per pixel centre: with the same
-    coverage in training, seeds 0 / 1 gave 30.10 / 29.98 dB, ST-LPIPS 0.029, relight 33.39 /
-    32.99 dB."""
+    the dark stage (0 or 1: off, a pixel whose centre ray hits is all garment). On `small` (same
+    weights, 2500 steps): seed 0 29.91 → 29.96 dB, SSIM 0.925 → 0.926, ST-LPIPS 0.024 → 0.023,
+    relight 33.95 → 34.05 dB; seed 1 30.09 → 30.14 dB, 0.922 → 0.924. Training keeps one ray per
+    pixel centre: with the same coverage in training, seeds 0 / 1 gave 30.10 / 29.98 dB, ST-LPIPS
+    0.029, relight 33.39 / 32.99 dB."""
     pixel_supersample: int = option(2)
     """In rendering, each pixel is the mean of this many² rays through a stratified grid of
     sub-pixel squares, as a camera pixel integrates the light over its area (1: one ray through

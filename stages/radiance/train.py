@@ -389,16 +389,10 @@ def render_view(model: GarmentField, cam: dict, caster: MeshCaster, lights: Ligh
     `edge_supersample` > 1 the (sub-)pixels along the mesh's silhouette are scaled by the share of
     them the mesh covers (`raycast.silhouette_coverage`): anti-aliased edges, as a camera sees them."""
     k = max(1, int(pixel_supersample))
-    if k == 1:
-        return _render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk,
-                            code_override, early_stop, edge_supersample, (0.0, 0.0), 1.0)
-    grid = (np.arange(k) + 0.5) / k - 0.5
-    total = None
-    for dy in grid:
-        for dx in grid:
-            img = _render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk,
-                               code_override, early_stop, edge_supersample, (float(dx), float(dy)), 1.0 / k)
-            total = img if total is None else total + img
+    grid = (np.arange(k) + 0.5) / k - 0.5  # k = 1: the pixel centre, footprint the whole pixel
+    total = sum(_render_rays(model, cam, caster, lights, weights, s, half_width, shadow_offset, bbox_margin, chunk,
+                             code_override, early_stop, edge_supersample, (float(dx), float(dy)), 1.0 / k)
+                for dy in grid for dx in grid)
     return total / (k * k)
 
 
