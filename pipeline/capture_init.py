@@ -223,6 +223,8 @@ class Scan:
     notes: list[str] = field(default_factory=list)
     questions: list[str] = field(default_factory=list)
     renamed: dict[str, str] = field(default_factory=dict)
+    views: bool = False
+    """One camera per photo of a flat folder (a multi-view set)."""
 
 
 def _camera_id(name: str, scan: Scan) -> str:
@@ -232,9 +234,11 @@ def _camera_id(name: str, scan: Scan) -> str:
     return cam
 
 
-def scan_folder(folder: Path, excluded: set[Path], option: str, known: list[str] | None = None) -> Scan:
+def scan_folder(folder: Path, excluded: set[Path], option: str, known: list[str] | None = None,
+                views: bool = False) -> Scan:
     """Cameras and their images in `folder`: one sub-folder per camera, else a leading camera token
-    in the file names, else one camera (`cam0`, or the only camera of `known`)."""
+    in the file names, else, for a flat folder, one camera (`cam0`, or the only camera of `known`)
+    or, with `views`, one camera per photo (a multi-view set shot under one lighting)."""
     entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
     subdirs = [d for d in entries if d.is_dir() and not d.name.startswith(".") and d.name not in RESERVED_DIRS
                and d.resolve() not in excluded]
@@ -298,6 +302,15 @@ def scan_folder(folder: Path, excluded: set[Path], option: str, known: list[str]
             for f, m in zip(top, matches):
                 cam = _camera_id(m.group("cam"), scan)
                 scan.cameras.setdefault(cam, []).append(ImageFile(path=f, camera=cam, token=m.group("rest")))
+        elif top and views:
+            scan.rule = ("a flat folder of photos and no lights (a multi-view set: one camera per photo, "
+                         "one lighting 'photo')")
+            for f in top:
+                cam = _camera_id(f.stem, scan)
+                if cam in scan.cameras:
+                    raise InitError(f"{folder}: two photos give camera id {cam!r} ({f.name}); rename one")
+                scan.cameras[cam] = [ImageFile(path=f, camera=cam, token="photo")]
+            scan.views = True
         elif top:
             cam = known[0] if known and len(known) == 1 else "cam0"
             if known and len(known) > 1:
@@ -509,7 +522,8 @@ class _Init:
     def find_cameras(self) -> None:
         opts = self.opts
         excluded = {Path(p).resolve() for p in (opts.mask, opts.masks, opts.calibration, opts.ground_truth) if p}
-        self.scan = scan_folder(self.images_dir, excluded, "IMAGES_DIR")
+        self.scan = scan_folder(self.images_dir, excluded, "IMAGES_DIR",
+                                views=opts.lights is None and opts.patterns is None)
         if not self.scan.cameras:
             hint = (f"; its images/ sub-folder has some: pipeline init {self.images_dir / 'images'}"
                     if (self.images_dir / "images").is_dir() else "")
@@ -835,6 +849,8 @@ class _Init:
                 entry["extrinsics"] = self.extrinsics[cam][0]
             if cam in self.mask_of:
                 entry["mask"] = self.mask_of[cam]
+            if self.scan.views and cam not in self.intrinsics and len(set(self.size.values())) == 1:
+                entry["intrinsics_group"] = "lens"  # one camera moved around: one lens to estimate
             cameras.append(entry)
         data: dict = {"schema_version": SCHEMA_VERSION, "name": self.name, "length_unit": self.length_unit,
                       "cameras": cameras}

@@ -14,10 +14,17 @@ one `cv2.calibrateCamera`, one K and distortion, each photo its own board pose):
 3. calibrate, then repeatedly: reject photos whose fitted pose is edge-on or behind the camera,
    the worst photo whose median corner error is far above its camera's typical one, or else
    the worst corner of each photo far off the fit; refit after each step;
-4. refuse (StageInputError naming the cameras and the fix) when too few photos remain or the
-   result is not trustworthy: non-finite values, RMS above `max_rms_px`, photos that all face
-   the camera (focal length undetermined), a focal length OpenCV reports as uncertain, a
-   principal point outside the image, a radial distortion that folds inside the image.
+4. choose the distortion model (`distortion_model: auto`): k1k2p1p2 unless its fit folds back
+   or photos left out of the fit are predicted clearly worse than by another model;
+5. refuse (StageInputError naming the cameras and the fix) when too few photos remain or the
+   result is not trustworthy: non-finite values, RMS above `max_rms_px`, fewer than 2 tilted
+   photos (focal length undetermined), a focal length uncertain by more than
+   `max_focal_sd_rel`, a principal point outside the image, a radial distortion that folds
+   inside the image; warn, and keep the result with its standard deviations, when the focal
+   length is uncertain by more than `warn_focal_sd_rel`.
+
+When no photo shows a ChArUco corner of the board described but its markers are found, the other
+legacy layout and the board turned by 90 degrees are tried, and one that fits is used with a warning.
 
 Cameras whose intrinsics the manifest gives are passed through ("source": "manifest"); the
 stage is skipped when every camera has them. Pixel convention: OpenCV (centre of the top-left
@@ -63,11 +70,13 @@ DISTORTION_FLAGS = {
 class CalibrateConfig:
     """Settings of the calibrate stage."""
 
-    distortion_model: Literal["k1k2", "k1k2p1p2", "k1k2p1p2k3"] = option("k1k2p1p2")
-    """Lens distortion coefficients to fit (the others are held at 0): radial k1 k2, tangential p1 p2,
-    radial k3. Measured on the small synthetic capture (worst of 24 cameras): without p1 p2 the
-    principal point absorbs the tangential part (4.1 px off instead of 0.44 px); k3 over-fits the
-    frame corners (lens error 0.67 px instead of 0.55 px)."""
+    distortion_model: Literal["auto", "k1k2", "k1k2p1p2", "k1k2p1p2k3"] = option("auto")
+    """Lens distortion coefficients to fit (the others held at 0): radial k1 k2, tangential p1 p2,
+    radial k3. `auto` fits each: k1k2p1p2 unless its fit folds back or its held-out corner error
+    (photos left out in turn) exceeds the best model's by `model_tolerance`; then the best."""
+    model_tolerance: Annotated[float, Field(ge=0.0, le=1.0)] = option(0.25)
+    """`auto`: how much larger (fraction) k1k2p1p2's held-out corner error may be than the best
+    model's before another model replaces it; lower it to follow the held-out error more."""
     min_corners: Annotated[int, Field(ge=4)] = option(8)
     """A board photo with fewer detected ChArUco corners than this is rejected."""
     min_views: Annotated[int, Field(ge=2)] = option(3)
@@ -91,9 +100,12 @@ class CalibrateConfig:
     all face the camera leave the focal length undetermined (a far board and a long lens look alike)."""
     max_rms_px: Annotated[float, Field(gt=0.0)] = option(2.0)
     """Refuse a calibration whose final reprojection RMS is above this (pixels)."""
-    max_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.02)
-    """Refuse a calibration whose focal length the photos leave uncertain by more than this
-    fraction (OpenCV's standard deviation estimate; few corners in few photos do this)."""
+    warn_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.02)
+    """Warn when the photos leave the focal length uncertain by more than this fraction (OpenCV's
+    standard deviation estimate); the result is kept, its uncertainty written beside it."""
+    max_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.15)
+    """Refuse a calibration whose focal length is uncertain by more than this fraction: the
+    photos do not determine it (nearly all face the camera, or too few corners)."""
     refine_corners: bool = option(True)
     """Refine the detector's corners on the linear luminance (cv2.cornerSubPix); off keeps the
     detector's own refinement on the 8-bit image (measured: reprojection RMS 3x, focal error 2x
@@ -134,7 +146,7 @@ class View:
 
 class Calibrate(Stage):
     name = "calibrate"
-    version = "3"
+    version = "4"
     upstream = ()
     config_class = CalibrateConfig
 
@@ -195,11 +207,31 @@ class Calibrate(Stage):
         # 1. Detection.
         board = make_board(m.board)
         shot_indices = [i for cam in todo for i in shots_of[cam.id]]
-        views = self._detect_all(ctx, board, shot_indices, threads)
+        views = self._detect_all(ctx, board, shot_indices, threads, report=False)
+        spec = m.board
+        if not any(len(v.ids) for v in views.values()) and any(v.markers for v in views.values()):
+            # Markers but no corner anywhere: the layout may be the other ChArUco variant (OpenCV's
+            # legacy pattern) or the board turned by 90 degrees (squares_x and squares_y swapped).
+            for variant in layout_variants(spec):
+                trial = self._detect_all(ctx, make_board(variant), shot_indices, threads, report=False)
+                if sum(len(v.ids) for v in trial.values()) > 0:
+                    what = describe_layout(variant)
+                    if spec.stage_poses:
+                        raise StageInputError(
+                            f"capture.yaml: board: the photos show {what}, not the board described "
+                            f"({describe_layout(spec)}); the board's stage_poses are given in its frame, so "
+                            "fix board in capture.yaml rather than have it guessed")
+                    ctx.say(f"WARNING: no photo shows the board described in capture.yaml ({describe_layout(spec)}), "
+                            f"but they show {what}: calibrating with that (write it in capture.yaml)")
+                    board, views, spec = make_board(variant), trial, variant
+                    break
+        for i in shot_indices:
+            if views[i].reason:
+                ctx.say(f"rejected {views[i].file}: {views[i].reason}")
 
         hint = spec_hint(list(views.values()))
 
-        # 2.-4. Calibration per group.
+        # 2.-5. Calibration per group.
         cameras_out: dict[str, dict] = {}
         failures: list[tuple[list[str], str]] = []
         for key, cam_ids in ctx.progress(list(groups.items()), total=len(groups), desc="calibrating"):
@@ -214,9 +246,13 @@ class Calibrate(Stage):
             for cid in cam_ids:
                 cameras_out[cid] = _camera_entry(cid, group_name, size, result, [v for v in group_views
                                                                                  if v.camera == cid])
+            sd = result["sd"]
+            held = result["held_out_px"]
             ctx.say(f"{_cams(cam_ids)}: RMS {result['rms_px']:.3f} px from {len(result['used'])} board photos, "
-                    f"fx {result['K'][0, 0]:.2f} fy {result['K'][1, 1]:.2f} cx {result['K'][0, 2]:.2f} "
-                    f"cy {result['K'][1, 2]:.2f}")
+                    f"fx {result['K'][0, 0]:.2f} ± {sd[0]:.2f} fy {result['K'][1, 1]:.2f} cx {result['K'][0, 2]:.2f} "
+                    f"± {sd[2]:.2f} cy {result['K'][1, 2]:.2f} ± {sd[3]:.2f}, distortion {result['model']}"
+                    + (" (held-out corner RMS " + ", ".join(f"{m} {e:.3f}" for m, e in held.items()) + " px)"
+                       if held else ""))
         if failures:
             (first_ids, first), rest = failures[0], failures[1:]
             same = [ids for ids, why in rest if why == first]
@@ -239,7 +275,7 @@ class Calibrate(Stage):
         # Shots of the board at a known stage pose (board.stage_poses) go to sfm as control
         # points: their corners' stage coordinates tie the cameras to the stage frame.
         shots_json = [{**_view_json(views[i]), "board_pose": m.calibration[i].board_pose} for i in shot_indices]
-        detections = {"board": m.board.model_dump(mode="json"), "shots": shots_json,
+        detections = {"board": spec.model_dump(mode="json"), "shots": shots_json,
                       "stage_poses": {p.id: {"R": p.rotation_matrix(), "t": list(p.t)} for p in m.board.stage_poses}}
         (ctx.out_dir / "detections.json").write_text(json.dumps(detections, allow_nan=False))
         return StageResult(artifacts={"intrinsics": "intrinsics.json", "detections": "detections.json"},
@@ -247,7 +283,8 @@ class Calibrate(Stage):
 
     # -----------------------------------------------------------------------------------------
 
-    def _detect_all(self, ctx: StageContext, board, indices: list[int], threads: int) -> dict[int, View]:
+    def _detect_all(self, ctx: StageContext, board, indices: list[int], threads: int,
+                    report: bool = True) -> dict[int, View]:
         cfg: CalibrateConfig = ctx.config
         m = ctx.capture.manifest
         local = threading.local()
@@ -275,9 +312,10 @@ class Calibrate(Stage):
         with ThreadPoolExecutor(max_workers=threads) as pool:
             for view in ctx.progress(pool.map(work, indices), total=len(indices), desc="detecting"):
                 views[view.index] = view
-        for i in indices:
-            if views[i].reason:
-                ctx.say(f"rejected {views[i].file}: {views[i].reason}")
+        if report:
+            for i in indices:
+                if views[i].reason:
+                    ctx.say(f"rejected {views[i].file}: {views[i].reason}")
         return views
 
     def _metrics(self, ctx: StageContext, cameras: dict[str, dict]) -> dict[str, Any]:
@@ -324,6 +362,21 @@ def make_board(spec) -> "cv2.aruco.CharucoBoard":
     if spec.legacy_pattern:
         board.setLegacyPattern(True)
     return board
+
+
+def layout_variants(spec) -> list:
+    """The other layouts a board spec may have meant: legacy pattern toggled, board turned (squares
+    swapped), both."""
+    out = [spec.model_copy(update={"legacy_pattern": not spec.legacy_pattern})]
+    if spec.squares_x != spec.squares_y:
+        turned = spec.model_copy(update={"squares_x": spec.squares_y, "squares_y": spec.squares_x})
+        out += [turned, turned.model_copy(update={"legacy_pattern": not spec.legacy_pattern})]
+    return out
+
+
+def describe_layout(spec) -> str:
+    return (f"a {spec.squares_x}x{spec.squares_y} board (squares_x x squares_y), "
+            f"legacy_pattern {'true' if spec.legacy_pattern else 'false'}")
 
 
 def make_detector(board, cfg: CalibrateConfig) -> "cv2.aruco.CharucoDetector":
@@ -492,7 +545,11 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
     if len(usable) < cfg.min_views:
         raise GroupRefused(f"only {_photos(len(usable))} of {total} (min_views = {cfg.min_views}; "
                            f"{_reject_summary(views)}); {fix}{hint}")
-    flags = DISTORTION_FLAGS[cfg.distortion_model]
+    auto = cfg.distortion_model == "auto"
+    # Outliers are judged under the tangential model (the richest that does not over-fit the frame
+    # corners of a well-covered camera); `auto` picks the final model afterwards.
+    model = "k1k2p1p2" if auto else cfg.distortion_model
+    flags = DISTORTION_FLAGS[model]
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     guess = None
     while True:
@@ -561,6 +618,9 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
         if len(usable) < cfg.min_views:
             raise GroupRefused(f"only {_photos(len(usable))} of {total} after rejecting outliers "
                                f"(min_views = {cfg.min_views}; {_reject_summary(views)}); {fix}")
+    held_out: dict[str, float] = {}
+    if auto:
+        model, K, D, sd, held_out = choose_model(usable, size, cfg, criteria)
     points = np.concatenate([(cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)[0].reshape(-1, 2)
                               - v.image_points) for v in usable])
     rms = float(np.sqrt(np.mean(np.sum(points ** 2, axis=1))))
@@ -570,8 +630,86 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
         raise GroupRefused(f"the board faces the camera in nearly every photo ({tilted} of {len(usable)} tilted by "
                            f"min_tilt_deg = {cfg.min_tilt_deg:g} deg or more, the most {most:.0f} deg), so the "
                            "focal length is not determined; add board photos tilted 20-45 deg in different directions")
-    _check_result(K, D, rms, sd, size, cfg, fix)
-    return {"K": K, "D": D, "rms_px": rms, "used": usable, "sd": sd}
+    warning = _check_result(K, D, rms, sd, size, cfg, fix)
+    if warning:
+        say(f"WARNING: {warning}")
+    return {"K": K, "D": D, "rms_px": rms, "used": usable, "sd": sd, "model": model, "held_out_px": held_out,
+            "warning": warning}
+
+
+PREFERRED_MODEL = "k1k2p1p2"
+"""`auto` keeps this model unless the photos speak against it. Measured on the synthetic captures
+(worst of 24 cameras): without p1 p2 the principal point absorbs the tangential part (4.1 px off
+instead of 0.44 px); with k3 the frame corners are over-fitted (lens error 0.67 px instead of
+0.55 px). The held-out corner error alone picks worse models there (principal point worst 0.98
+px instead of 0.47 px on `small`; on `tiny` k1k2 was 10 % better held out and 2.9 px off instead
+of 1.6 px), as each held-out photo's own pose absorbs part of a principal-point error."""
+
+
+def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria):
+    """The distortion model the photos support: each model's corner error on photos left out of
+    its fit (up to 5 folds; each left-out photo's pose from its own corners by PnP); then
+    PREFERRED_MODEL unless it folds back or is `model_tolerance` worse than the best, else the best
+    model whose fit does not fold back. Updates the views' poses to the chosen fit; returns
+    (model, K, D, sd, held-out RMS per model)."""
+    n = len(usable)
+    folds = min(n, 5)
+    held: dict[str, float] = {}
+    fits: dict[str, tuple] = {}
+    for name, flags in DISTORTION_FLAGS.items():
+        full = _fit(usable, size, flags, criteria)  # OpenCV's own start (a tangential start can sit in
+        # another minimum of a weak set: fx 403 +- 46 px instead of 472 +- 13 on four real photos)
+        if full is None:
+            continue
+        sq, count = 0.0, 0
+        for f in range(folds):
+            train = [v for i, v in enumerate(usable) if i % folds != f]
+            fit = _fit(train, size, flags, criteria, full[:2]) if len(train) >= 2 else None
+            if fit is None:
+                sq = math.inf
+                break
+            for v in (v for i, v in enumerate(usable) if i % folds == f):
+                err = _pnp_residuals(v, fit[0], fit[1])
+                sq += float(np.sum(err ** 2))
+                count += len(err)
+        if count and math.isfinite(sq):
+            held[name] = math.sqrt(sq / count)
+            fits[name] = full
+    if not held:
+        raise GroupRefused("OpenCV could not fit the board photos with any distortion model (degenerate geometry)")
+    best = min(held.values())
+    folding = {m for m in held if _distortion_folds(fits[m][0], fits[m][1], size)}
+    preferred = PREFERRED_MODEL
+    if preferred in held and preferred not in folding and held[preferred] <= best * (1 + cfg.model_tolerance):
+        chosen = preferred
+    else:
+        chosen = min((m for m in held if m not in folding), key=held.get, default=preferred if preferred in held
+                     else min(held, key=held.get))
+    for m in folding:
+        held[m + " (folds back)"] = held.pop(m)
+    K, D, rvecs, tvecs, sd = fits[chosen]
+    for v, rv, tv in zip(usable, rvecs, tvecs):
+        v.rvec, v.tvec = np.asarray(rv, np.float64).reshape(3), np.asarray(tv, np.float64).reshape(3)
+        proj, _ = cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)
+        v.rms_px = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - v.image_points) ** 2, axis=1))))
+        v.tilt_deg = _tilt_deg(v)
+    return chosen, K, D, sd, held
+
+
+def _pnp_residuals(v: View, K, D) -> np.ndarray:
+    """Corner errors of a photo under intrinsics (K, D) at its best pose for them."""
+    obj, img = v.object_points.astype(np.float64), v.image_points.astype(np.float64)
+    try:
+        ok, rv, tv = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_ITERATIVE)
+        if ok:
+            rv, tv = cv2.solvePnPRefineLM(obj, img, K, D, rv, tv)
+    except cv2.error:
+        ok = False
+    if not ok:
+        return np.full(len(obj), 1e6)
+    proj, _ = cv2.projectPoints(obj, rv, tv, K, D)
+    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+    return np.where(np.isfinite(err), err, 1e6)
 
 
 def _fit(views: list[View], size, flags, criteria, guess=None):
@@ -606,7 +744,8 @@ def _tilt_deg(v: View) -> float | None:
     return math.degrees(math.acos(min(1.0, cos)))
 
 
-def _check_result(K, D, rms, sd, size, cfg: CalibrateConfig, fix: str) -> None:
+def _check_result(K, D, rms, sd, size, cfg: CalibrateConfig, fix: str) -> str:
+    """Refuse an untrustworthy fit (GroupRefused); return a warning for a weak one ('' if none)."""
     w, h = size
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if not (np.isfinite(K).all() and np.isfinite(D).all() and math.isfinite(rms)):
@@ -625,6 +764,12 @@ def _check_result(K, D, rms, sd, size, cfg: CalibrateConfig, fix: str) -> None:
     folds = _distortion_folds(K, D, size)
     if folds:
         raise GroupRefused(f"the fitted distortion folds back inside the image ({folds}); {fix}")
+    if sd_f > cfg.warn_focal_sd_rel:
+        return (f"the board photos leave the focal length uncertain: fx {fx:.1f} ± {sd[0]:.1f} px "
+                f"(±{100 * sd_f:.1f} %, warn_focal_sd_rel = {cfg.warn_focal_sd_rel:g}), principal point "
+                f"± {max(sd[2], sd[3]):.1f} px; the result is used; for a firmer one add board photos tilted "
+                "20-45 deg in different directions")
+    return ""
 
 
 def _distortion_folds(K, D, size) -> str:
@@ -661,6 +806,9 @@ def _camera_entry(cid: str, group: str | None, size, result: dict, views: list[V
         "rms_px": _finite(rms),
         "group_rms_px": _finite(result["rms_px"]) if group is not None else None,
         "std_dev": {"fx": _finite(sd[0]), "fy": _finite(sd[1]), "cx": _finite(sd[2]), "cy": _finite(sd[3])},
+        "distortion_model": result["model"],
+        "held_out_rms_px": {k: _finite(v) for k, v in result["held_out_px"].items()},
+        "warning": result["warning"] or None,
         "views_used": [v.file for v in used],
         "views_rejected": [{"file": v.file, "reason": v.reason} for v in views if v.reason is not None],
     }

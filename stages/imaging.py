@@ -50,6 +50,39 @@ def decode_image(path: Path, encoding: str = "auto") -> np.ndarray:
     """Linear RGB float32 (H, W, 3) in [0, 1] from any supported file; ImageDecodeError if not."""
     if path.suffix.lower() in RAW_SUFFIXES:
         return _decode_raw(path)
+    return _finish_float(_read_samples(path)[..., ::-1], encoding)
+
+
+_SRGB_TO_LINEAR_U16 = np.round(srgb_to_linear(np.arange(256, dtype=np.float64) / 255.0) * 65535.0).astype(np.uint16)
+_IDENTITY_U16 = np.round(np.arange(256, dtype=np.float64) / 255.0 * 65535.0).astype(np.uint16)
+
+
+def decode_image_u16(path: Path, encoding: str = "auto") -> np.ndarray:
+    """Linear RGB uint16 (H, W, 3), value / 65535 = linear, from any supported file.
+
+    The same values as `decode_image` rounded to 16 bits, without its float32 detour for 8-bit
+    files (a 256-entry table): ingest's fast path for large JPEGs."""
+    if path.suffix.lower() in RAW_SUFFIXES:
+        return _to_u16(_decode_raw(path))
+    image = _read_samples(path)
+    image = image[..., ::-1]
+    if image.dtype == np.uint8:
+        table = _IDENTITY_U16 if encoding == "linear" else _SRGB_TO_LINEAR_U16
+        return np.ascontiguousarray(table[image])
+    if image.dtype == np.uint16 and encoding != "srgb":
+        return np.ascontiguousarray(image)
+    return _to_u16(_finish_float(image, encoding))
+
+
+def _to_u16(linear: np.ndarray) -> np.ndarray:
+    out = np.clip(linear, 0.0, 1.0)
+    out *= 65535.0
+    out += 0.5
+    return out.astype(np.uint16)
+
+
+def _read_samples(path: Path) -> np.ndarray:
+    """The file's samples as OpenCV decodes them (BGR, 8/16-bit or float), checked complete."""
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -61,7 +94,11 @@ def decode_image(path: Path, encoding: str = "auto") -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR)
     if image is None:
         raise ImageDecodeError("not a readable image (corrupt or unsupported format)")
-    image = image[..., ::-1]  # BGR → RGB
+    return image
+
+
+def _finish_float(image: np.ndarray, encoding: str) -> np.ndarray:
+    """Linear float32 of RGB samples of any depth (the tail of `decode_image`)."""
     if image.dtype == np.uint8:
         values = image.astype(np.float32) / 255.0
         return values if encoding == "linear" else srgb_to_linear(values)
@@ -104,7 +141,7 @@ def _decode_raw(path: Path) -> np.ndarray:
         # camera → XYZ → linear sRGB, normalised so that camera white stays white.
         to_srgb = _XYZ_TO_LINEAR_SRGB @ np.linalg.inv(cam_xyz)
         to_srgb = to_srgb / to_srgb.sum(axis=1, keepdims=True)
-        rgb = np.einsum("ij,hwj->hwi", to_srgb, rgb).astype(np.float32)
+        rgb = cv2.transform(rgb, to_srgb.astype(np.float32))
     return np.clip(rgb, 0.0, 1.0)
 
 

@@ -4,25 +4,35 @@ foreground masks.
 Outputs (in the stage folder):
 - `shots/CAM.npy`: (n_shots, H, W, 3) uint16, linear sRGB primaries, value / 65535 = linear
   (memory-map it with `np.load(path, mmap_mode="r")`; 16-bit like the best input formats);
-- `masks/CAM.png`: 8-bit foreground mask (255 = garment), the manifest's or estimated;
+- `masks/CAM.png`: 8-bit foreground mask (255 = garment): the manifest's; else, on a dark stage,
+  estimated from the lit shots; on a lit background (a backdrop, a room) the full frame, since
+  the garment cannot be told from what is behind it by brightness;
 - `index.json`: per camera its shots in array order with labels (file, pattern, time, encoding,
-  saturated fraction, mean garment level) and the best-lit shot.
+  saturated fraction, mean garment level), the best-lit shot, the mask's source and the measured
+  background (`kind` dark/lit, `level` and `spread` as fractions of the bright level).
+
+Shots are decoded in parallel threads straight to 16-bit linear (a table for 8-bit files) and
+written into the memory-mapped arrays, so memory holds a few shots at a time whatever their number.
 """
 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
+
+from pydantic import Field
 
 from pipeline.config import option
 from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
-from .imaging import ImageDecodeError, decode_image, luminance
+from .imaging import ImageDecodeError, decode_image_u16
 
 ARRAY_SCALE = 65535.0
 
@@ -39,6 +49,15 @@ class IngestConfig:
     """Estimated masks: fill holes smaller than this fraction of the image."""
     saturation_level: float = option(0.995)
     """Linear value from which a sample counts as clipped."""
+    background: Literal["auto", "dark", "lit"] = option("auto")
+    """What is behind the garment: `dark` (a light stage: masks are estimated), `lit` (a backdrop,
+    a room, a building: no masks are estimated) or `auto` (measured per camera)."""
+    dark_background_max: Annotated[float, Field(gt=0.0, lt=1.0)] = option(0.05)
+    """`auto`: a camera sees a dark stage when the median of its image border, in its brightest
+    shot, is at most this fraction of the bright level; raise it for a dimly lit backdrop."""
+    background_border: Annotated[float, Field(gt=0.0, le=0.25)] = option(0.04)
+    """Width of the border band measured for the background, as a fraction of the image's
+    shorter side."""
 
 
 def _ground_truth_masks(capture) -> dict[str, str]:
@@ -53,9 +72,21 @@ def _ground_truth_masks(capture) -> dict[str, str]:
     return found
 
 
+@dataclass
+class _Camera:
+    """One camera's ingest in progress: its array, the running per-pixel maximum, its records."""
+
+    cam: object
+    shots: list
+    array: np.ndarray
+    lum_max: np.ndarray
+    lock: threading.Lock
+    records: list
+
+
 class Ingest(Stage):
     name = "ingest"
-    version = "1"
+    version = "2"
     config_class = IngestConfig
 
     def inputs(self, capture, config) -> StageInputs:
@@ -73,67 +104,119 @@ class Ingest(Stage):
         index: dict = {"dtype": "uint16", "scale": 1.0 / ARRAY_SCALE, "colour_space": "linear sRGB (Rec. 709)",
                        "cameras": {}}
         gt_masks = _ground_truth_masks(capture)
+        saturation = int(round(cfg.saturation_level * ARRAY_SCALE))
+        jobs: dict[str, _Camera] = {}
+        for cam in capture.manifest.cameras:
+            shots = capture.shots_for_camera(cam.id)
+            if not shots:
+                ctx.say(f"camera {cam.id} has no shots; it is left out")
+                continue
+            array = np.lib.format.open_memmap(ctx.out_dir / f"shots/{cam.id}.npy", mode="w+", dtype=np.uint16,
+                                              shape=(len(shots), cam.height, cam.width, 3))
+            jobs[cam.id] = _Camera(cam, shots, array, np.zeros((cam.height, cam.width), np.float32),
+                                   threading.Lock(), [None] * len(shots))
+
+        def shot_work(job: _Camera, i: int) -> None:
+            # Decode, convert, store and summarise one shot; nothing of its size outlives the call.
+            shot = job.shots[i]
+            image = self._decode(ctx, shot.file, shot.encoding, job.cam)
+            job.array[i] = image
+            lum = luminance_u16(image)
+            saturated = float((image >= saturation).any(axis=2).mean())
+            del image
+            with job.lock:
+                np.maximum(job.lum_max, lum, out=job.lum_max)
+            job.records[i] = {"index": i, "file": shot.file, "pattern": shot.pattern, "time": shot.time,
+                              "encoding": shot.encoding, "saturated": round(saturated, 6),
+                              "_lum": _summary_image(lum)}
+
+        tasks = [(job, i) for job in jobs.values() for i in range(len(job.shots))]
+        # Threads: the decoders, table look-ups and numpy reductions release the GIL.
+        with ThreadPoolExecutor(max_workers=max(1, ctx.threads)) as pool:
+            futures = [pool.submit(shot_work, job, i) for job, i in tasks]
+            for future in ctx.progress(as_completed(futures), total=len(futures), desc="decoding"):
+                future.result()
+            for job in jobs.values():
+                job.array.flush()
+            finished = list(pool.map(lambda job: self._finish_camera(ctx, job, cfg), jobs.values()))
+
         ious, saturated_max, total = [], 0.0, 0
-        shots_by_camera = {c.id: capture.shots_for_camera(c.id) for c in capture.manifest.cameras}
-        n_all = sum(len(v) for v in shots_by_camera.values())
-        bar = iter(ctx.progress(range(n_all), total=n_all, desc="decoding"))
-        with ThreadPoolExecutor(max_workers=ctx.threads) as pool:
-            for cam in capture.manifest.cameras:
-                shots = shots_by_camera[cam.id]
-                if not shots:
-                    ctx.say(f"camera {cam.id} has no shots; it is left out")
-                    continue
-                array_rel = f"shots/{cam.id}.npy"
-                array = np.lib.format.open_memmap(ctx.out_dir / array_rel, mode="w+", dtype=np.uint16,
-                                                  shape=(len(shots), cam.height, cam.width, 3))
-                lum_max = np.zeros((cam.height, cam.width), np.float32)
-                records = []
-                decoded = pool.map(lambda s, cam=cam: (s, self._decode(ctx, s.file, s.encoding, cam)), shots)
-                for i, (shot, image) in enumerate(decoded):
-                    array[i] = np.round(np.clip(image, 0.0, 1.0) * ARRAY_SCALE).astype(np.uint16)
-                    lum = luminance(image)
-                    np.maximum(lum_max, lum, out=lum_max)
-                    saturated = float((image >= cfg.saturation_level).any(axis=2).mean())
-                    saturated_max = max(saturated_max, saturated)
-                    records.append({"index": i, "file": shot.file, "pattern": shot.pattern, "time": shot.time,
-                                    "encoding": shot.encoding, "saturated": round(saturated, 6), "_lum": lum})
-                    next(bar, None)
-                array.flush()
-                del array
-                if cam.mask:
-                    mask = self._decode(ctx, cam.mask, "linear", cam).mean(axis=2) > 0.5
-                    mask_source = "manifest"
-                else:
-                    mask = estimate_mask(lum_max, cfg)
-                    mask_source = "estimated from the lit shots"
-                cv2.imwrite(str(ctx.out_dir / "masks" / f"{cam.id}.png"), mask.astype(np.uint8) * 255)
-                for r in records:
-                    lum = r.pop("_lum")
-                    r["garment_level"] = float(lum[mask].mean()) if mask.any() else 0.0
-                best = max(records, key=lambda r: (r["saturated"] < 0.02, capture.is_training_shot(shots[r["index"]]),
-                                                   r["garment_level"]))
-                index["cameras"][cam.id] = {"width": cam.width, "height": cam.height, "array": array_rel,
-                                            "mask": f"masks/{cam.id}.png", "mask_source": mask_source,
-                                            "best_shot": best["index"], "shots": records}
-                total += len(records)
-                if cam.id in gt_masks:
-                    gt = cv2.imread(str(ctx.input_path(gt_masks[cam.id])), cv2.IMREAD_GRAYSCALE) > 127
-                    union = np.logical_or(gt, mask).sum()
-                    ious.append(float(np.logical_and(gt, mask).sum() / union) if union else 1.0)
+        backgrounds: dict[str, list[str]] = {}
+        for job, (entry, mask) in zip(jobs.values(), finished):
+            cam = job.cam
+            index["cameras"][cam.id] = entry
+            total += len(entry["shots"])
+            saturated_max = max([saturated_max] + [r["saturated"] for r in entry["shots"]])
+            backgrounds.setdefault(entry["background"]["kind"], []).append(cam.id)
+            if cam.id in gt_masks and entry["mask_source"] != FULL_FRAME:
+                gt = cv2.imread(str(ctx.input_path(gt_masks[cam.id])), cv2.IMREAD_GRAYSCALE) > 127
+                union = np.logical_or(gt, mask).sum()
+                ious.append(float(np.logical_and(gt, mask).sum() / union) if union else 1.0)
+        del jobs, finished
+        self._say_backgrounds(ctx, index["cameras"], backgrounds)
         (ctx.out_dir / "index.json").write_text(json.dumps(index, indent=1))
         metrics = {"ingest.shots": total, "ingest.cameras": len(index["cameras"]),
-                   "ingest.saturated_frac_max": saturated_max}
+                   "ingest.saturated_frac_max": saturated_max,
+                   "ingest.lit_background_cameras": len(backgrounds.get("lit", []))}
         if ious:
             metrics["ingest.mask_iou_mean"] = float(np.mean(ious))
             metrics["ingest.mask_iou_min"] = float(np.min(ious))
+        elif gt_masks:
+            ctx.skip_substep("mask accuracy", "no camera has an estimated or given mask (lit background)")
         else:
             ctx.skip_substep("mask accuracy", "the capture has no ground-truth masks")
         return StageResult(artifacts={"index": "index.json", "shots": "shots", "masks": "masks"}, metrics=metrics)
 
+    def _finish_camera(self, ctx: StageContext, job: _Camera, cfg: IngestConfig) -> tuple[dict, np.ndarray]:
+        """Background, mask, per-shot garment levels and the best-lit shot of one decoded camera."""
+        cam, records = job.cam, job.records
+        background = classify_background(job.lum_max, cfg)
+        if cam.mask:
+            mask = self._decode(ctx, cam.mask, "linear", cam).mean(axis=2) > ARRAY_SCALE / 2
+            source = "manifest"
+        elif background["kind"] == "lit":
+            mask = np.ones(job.lum_max.shape, bool)
+            source = FULL_FRAME
+        else:
+            mask = estimate_mask(job.lum_max, cfg)
+            source = "estimated from the lit shots"
+        cv2.imwrite(str(ctx.out_dir / "masks" / f"{cam.id}.png"), mask.astype(np.uint8) * 255)
+        small_mask = None
+        for r in records:
+            lum = r.pop("_lum").astype(np.float32)
+            if small_mask is None:
+                small_mask = cv2.resize(mask.astype(np.float32), lum.shape[::-1], interpolation=cv2.INTER_AREA) > 0.5
+            r["garment_level"] = float(lum[small_mask].mean()) if small_mask.any() else 0.0
+        best = max(records, key=lambda r: (r["saturated"] < 0.02, ctx.capture.is_training_shot(job.shots[r["index"]]),
+                                           r["garment_level"]))
+        entry = {"width": cam.width, "height": cam.height, "array": f"shots/{cam.id}.npy",
+                 "mask": f"masks/{cam.id}.png", "mask_source": source, "background": background,
+                 "best_shot": best["index"], "shots": records}
+        return entry, mask
+
+    @staticmethod
+    def _say_backgrounds(ctx: StageContext, cameras: dict, kinds: dict[str, list[str]]) -> None:
+        for kind, ids in kinds.items():
+            levels = [cameras[c]["background"]["level"] for c in ids]
+            spreads = [cameras[c]["background"]["spread"] for c in ids]
+            what = "a dark stage" if kind == "dark" else "a lit background"
+            if ctx.config.background != "auto":
+                what += f" (set: ingest.background = {ctx.config.background})"
+            where = f"camera {ids[0]}" if len(ids) == 1 else f"{len(ids)} cameras ({_id_range(ids)})"
+            line = (f"{where}: {what} (background at {100 * np.median(levels):.1f} % of the bright level, spread "
+                    f"{100 * np.median(spreads):.1f} %)")
+            own = [c for c in ids if cameras[c]["mask_source"] == "manifest"]
+            if kind == "lit":
+                line += ("; garment masks are not estimated on it: sfm uses the full frame, mesh bounds its search "
+                         "by the sparse points (give cameras[].mask in capture.yaml for garment masks)")
+                if own:
+                    line += f"; the manifest's masks are used for {_id_range(own)}"
+            ctx.say(line)
+
     @staticmethod
     def _decode(ctx: StageContext, rel: str, encoding: str, cam) -> np.ndarray:
         try:
-            image = decode_image(ctx.input_path(rel), encoding)
+            image = decode_image_u16(ctx.input_path(rel), encoding)
         except ImageDecodeError as exc:
             raise StageInputError(f"{rel}: {exc}; re-export or replace the file, or remove it from capture.yaml") from None
         h, w = image.shape[:2]
@@ -141,6 +224,52 @@ class Ingest(Stage):
             raise StageInputError(f"{rel} is {w}x{h}, but camera {cam.id} is {cam.width}x{cam.height} in "
                                   "capture.yaml; every image of a camera must have its resolution")
         return image
+
+
+FULL_FRAME = "full frame (lit background: no garment mask estimated)"
+SUMMARY_PIXELS = 16384
+"""Pixels of the reduced luminance kept per shot for its garment level (memory stays bounded)."""
+
+
+def luminance_u16(image: np.ndarray) -> np.ndarray:
+    """Linear luminance in [0, 1] (float32) of a uint16 linear RGB image."""
+    weights = np.array([[0.2126, 0.7152, 0.0722]], np.float32) / np.float32(ARRAY_SCALE)
+    return cv2.transform(image.astype(np.float32), weights)
+
+
+def _summary_image(lum: np.ndarray) -> np.ndarray:
+    h, w = lum.shape
+    s = max(1.0, float(np.sqrt(h * w / SUMMARY_PIXELS)))
+    if s <= 1.0:
+        return lum.astype(np.float16)
+    size = (max(1, int(round(w / s))), max(1, int(round(h / s))))
+    return cv2.resize(lum, size, interpolation=cv2.INTER_AREA).astype(np.float16)
+
+
+def _id_range(ids: list[str]) -> str:
+    return ", ".join(ids) if len(ids) <= 4 else f"{ids[0]} ... {ids[-1]}"
+
+
+def classify_background(lum_max: np.ndarray, cfg: IngestConfig) -> dict:
+    """Dark stage or lit background, from the image border of the per-pixel brightest shot.
+
+    The level is the border band's median, the spread its 10-90 % range, both as fractions of the
+    bright level (99.5th percentile of the whole image). A garment on a dark stage leaves the
+    border near black even where it reaches the border in places."""
+    h, w = lum_max.shape
+    level = float(np.percentile(lum_max, 99.5))
+    b = max(1, int(round(cfg.background_border * min(h, w))))
+    band = np.concatenate([lum_max[:b].ravel(), lum_max[-b:].ravel(), lum_max[b:-b, :b].ravel(),
+                           lum_max[b:-b, -b:].ravel()])
+    if level <= 0 or band.size == 0:
+        return {"kind": "dark", "level": 0.0, "spread": 0.0}
+    p10, p50, p90 = np.percentile(band, [10, 50, 90])
+    rel, spread = float(p50 / level), float((p90 - p10) / level)
+    if cfg.background == "auto":
+        kind = "dark" if rel <= cfg.dark_background_max else "lit"
+    else:
+        kind = cfg.background
+    return {"kind": kind, "level": round(rel, 5), "spread": round(spread, 5)}
 
 
 def estimate_mask(lum_max: np.ndarray, cfg: IngestConfig) -> np.ndarray:
@@ -159,12 +288,12 @@ def estimate_mask(lum_max: np.ndarray, cfg: IngestConfig) -> np.ndarray:
         keep[1:] = areas >= cfg.mask_min_component * areas.max()
         mask = keep[labels].astype(np.uint8)
     # Fill small holes (noise, dark thread) but keep large ones (real gaps in the garment).
-    inverse = 1 - mask
+    inverse = (1 - mask).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(inverse, connectivity=4)
-    limit = cfg.mask_max_hole * mask.size
-    for label in range(1, count):
-        x, y, w, h, area = stats[label]
-        touches_border = x == 0 or y == 0 or x + w == mask.shape[1] or y + h == mask.shape[0]
-        if not touches_border and area <= limit:
-            mask[labels == label] = 1
+    if count > 1:
+        x, y, w, h, area = (stats[:, k] for k in range(5))
+        touches_border = (x == 0) | (y == 0) | (x + w == mask.shape[1]) | (y + h == mask.shape[0])
+        fill = (~touches_border) & (area <= cfg.mask_max_hole * mask.size)
+        fill[0] = False
+        mask = mask | fill[labels]
     return mask.astype(bool)

@@ -7,6 +7,8 @@ bounds each pixel's depth search; a sweep of `num_depths` hypotheses behind the 
 surface is scored by ZNCC against `num_sources` neighbouring views; depths that neighbouring
 depth maps confirm are fused into a TSDF whose zero surface is meshed. Only observed voxels are
 meshed, so the thin two-sided cloth stays an open sheet (no Poisson closing into a blob).
+Without garment masks (ingest found a lit background) the sparse points' box, grown by a tenth,
+stands in for the hull: each ray searches all its depth inside the box, and there is no hull fill.
 A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
 that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
 in where the second leaves pixels unseen.
@@ -156,7 +158,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "6"
+    version = "7"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -200,12 +202,22 @@ class Mesh(Stage):
         ctx.say(f"{len(ids)} views, matching on {', '.join(channels)}, device {device.type}")
         views, colours, originals = self._load_views(ctx, ingest, index, cameras, ids, patterns, cfg)
 
-        hull = self._hull(ctx, sfm, views, cfg, device)
+        unmasked = [c for c in ids if index["cameras"][c].get("mask_source", "").startswith("full frame")]
+        if unmasked:
+            # No garment masks (a lit background): the search is bounded by the sparse points' box
+            # instead of a visual hull, and each ray searches all of its depth inside that box.
+            hull = self._region_box(sfm, cfg)
+            ctx.say(f"no garment masks for {len(unmasked)} of {len(ids)} cameras (lit background): depths searched "
+                    f"inside the sparse points' box ({', '.join(f'{x:.3g}' for x in hull.hi - hull.lo)}) instead "
+                    "of a visual hull")
+        else:
+            hull = self._hull(ctx, sfm, views, cfg, device)
         lo, hi = hull.occupied_bounds()
         diag = float(np.linalg.norm(hi - lo))
         centre = 0.5 * (lo + hi)
-        search = cfg.depth_range_rel * diag
-        ctx.say(f"visual hull: {int(hull.occupancy.sum())} voxels of {hull.voxel:.4g}, diagonal {diag:.4g}")
+        search = cfg.depth_range_rel * diag if not unmasked else np.inf
+        if not unmasked:
+            ctx.say(f"visual hull: {int(hull.occupancy.sum())} voxels of {hull.voxel:.4g}, diagonal {diag:.4g}")
 
         neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
         raw, hull_fronts, t0 = [], [], time.perf_counter()
@@ -243,7 +255,9 @@ class Mesh(Stage):
         V, Fc, C, n_fused = fuse_and_clean(filtered)
         if len(Fc) == 0:
             raise StageInputError("mesh: the fused surface is empty; too few consistent depths")
-        if cfg.hull_fill:
+        if unmasked:
+            ctx.skip_substep("hull fill", "without garment masks the box's walls are not a surface")
+        elif cfg.hull_fill:
             fused = MeshCaster(V, Fc)
             fills = [mvs.hull_side_fill(v, near, fused) for v, near in zip(views, hull_fronts)]
             n_fill = sum(int((f > 0).sum()) for f in fills)
@@ -506,6 +520,26 @@ class Mesh(Stage):
         c_lo, c_hi = coarse.occupied_bounds()
         pad = 2 * coarse.voxel
         return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device)
+
+    @staticmethod
+    def _region_box(sfm, cfg):
+        """A full hull over the sparse points' box (2-98 % per axis, grown by a tenth): the region
+        of interest when there are no masks."""
+        from . import mvs
+
+        import pycolmap
+
+        rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
+        pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+        if len(pts) < 20:
+            raise StageInputError(f"mesh: without garment masks the search region comes from the sparse points, and "
+                                  f"sfm triangulated only {len(pts)}; give cameras[].mask in capture.yaml")
+        p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+        pad = 0.1 * (p_hi - p_lo).max()
+        lo, hi = p_lo - pad, p_hi + pad
+        voxel = float((hi - lo).max() / cfg.hull_resolution)
+        dims = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 1)
+        return mvs.Hull(occupancy=np.ones((dims[2], dims[1], dims[0]), bool), lo=lo, voxel=voxel)
 
     @staticmethod
     def _ground_truth_metrics(ctx, cfg, ids, cameras, V, Fc) -> dict:

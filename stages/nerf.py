@@ -249,7 +249,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "9"
+    version = "10"
     upstream = ("ingest", "sfm", "mesh", "normals")
     optional_upstream = ("normals",)
     config_class = NerfConfig
@@ -297,6 +297,12 @@ class Nerf(Stage):
                 "the lights cannot be placed; give sfm board poses (board.stage_poses) or camera extrinsics")
         ingest = ctx.upstream["ingest"]
         index = json.loads(ingest.artifact("index").read_text())
+        unmasked = [c for c, e in index["cameras"].items() if e.get("mask_source", "").startswith("full frame")]
+        if unmasked:
+            raise StageInputError(
+                f"no garment mask for {len(unmasked)} camera(s) ({', '.join(unmasked[:4])}{', ...' if len(unmasked) > 4 else ''}): "
+                "ingest found a lit background, and the relightable field models the garment alone against it; "
+                "give cameras[].mask in capture.yaml, or shoot against a dark stage")
         mesh_view = ctx.upstream.get("mesh")
         if mesh_view is None or not mesh_view.available:
             raise StageInputError("the nerf stage samples near the mesh and casts shadows against it, "

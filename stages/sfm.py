@@ -63,6 +63,11 @@ class SfmConfig:
     """COLMAP's incremental mapper or the global (GLOMAP) one."""
     refine_intrinsics: bool = option(False)
     """Let bundle adjustment refine calibrated intrinsics (off: they are held fixed)."""
+    principal_point_min_views: Annotated[int, Field(ge=0)] = option(8)
+    """A lens shared by at least this many uncalibrated cameras (cameras[].intrinsics_group) has its
+    principal point refined by bundle adjustment too, not held at the image centre; 0: never. On
+    the real Middlebury temple (16 photos, principal point 18 px off centre): median rotation
+    error 0.49 deg instead of 0.93 deg."""
     use_masks: bool = option(True)
     """Extract features only on the garment (ingest masks, dilated)."""
     peak_threshold: float = option(0.004)
@@ -113,9 +118,13 @@ def _intrinsics_from_colmap(camera, scale: float) -> dict:
             "distortion": [float(d) for d in dist]}
 
 
+PRINCIPAL_POINT = "with the principal point"
+"""`refine` value: intrinsics refined by bundle adjustment, the principal point included."""
+
+
 class Sfm(Stage):
     name = "sfm"
-    version = "4"
+    version = "5"
     upstream = ("ingest", "calibrate")
     optional_upstream = ("calibrate",)
     config_class = SfmConfig
@@ -123,7 +132,8 @@ class Sfm(Stage):
     def inputs(self, capture, config) -> StageInputs:
         m = capture.manifest
         files = ground_truth_files(capture, ("cameras.json", "scene.json"))
-        part = [{"id": c.id, "width": c.width, "height": c.height, "intrinsics": c.model_dump(mode="json")["intrinsics"],
+        part = [{"id": c.id, "width": c.width, "height": c.height, "intrinsics_group": c.intrinsics_group,
+                 "intrinsics": c.model_dump(mode="json")["intrinsics"],
                  "extrinsics": c.model_dump(mode="json")["extrinsics"]} for c in m.cameras]
         return StageInputs(files=tuple(files), manifest=part)
 
@@ -147,29 +157,50 @@ class Sfm(Stage):
         database = work / "database.db"
         scales: dict[str, float] = {}
         names = []
-        for cam_id, entry in ctx.progress(index["cameras"].items(), total=len(index["cameras"]), desc="features"):
+        for cam_id, entry in index["cameras"].items():
             gray, mask, scale = self._feature_image(ingest, entry, cfg)
             scales[cam_id] = scale
             name = f"{cam_id}.png"
             names.append(name)
             cv2.imwrite(str(images_dir / name), gray)
             cv2.imwrite(str(masks_dir / f"{name}.png"), cv2.dilate(mask, np.ones((9, 9), np.uint8)))
+        # Extraction units: a camera with intrinsics alone (its own COLMAP camera, OPENCV); cameras
+        # without that share a lens (intrinsics_group: one photographer's camera moved around) as one
+        # SIMPLE_RADIAL camera estimated from all their photos; any other uncalibrated camera alone.
+        groups = {c.id: c.intrinsics_group for c in capture.manifest.cameras}
+        units: dict[str, list[str]] = {}
+        for cam_id in index["cameras"]:
+            shared = cam_id not in intrinsics and groups.get(cam_id) and \
+                sum(1 for c, g in groups.items() if g == groups[cam_id] and c not in intrinsics) > 1
+            units.setdefault(f"group {groups[cam_id]}" if shared else cam_id, []).append(cam_id)
+        for unit, cams in ctx.progress(units.items(), total=len(units), desc="features"):
             reader = pycolmap.ImageReaderOptions()
+            cam_id = cams[0]
             if cam_id in intrinsics:
-                reader.camera_model, params = _colmap_camera(intrinsics[cam_id], scale)
+                reader.camera_model, params = _colmap_camera(intrinsics[cam_id], scales[cam_id])
                 reader.camera_params = ",".join(f"{p:.12g}" for p in params)
             else:
-                reader.camera_model = "OPENCV"
+                reader.camera_model = "SIMPLE_RADIAL" if len(cams) > 1 else "OPENCV"
             if cfg.use_masks:
                 reader.mask_path = str(masks_dir)
             extraction = pycolmap.FeatureExtractionOptions()
             extraction.num_threads = 1  # see _map: one thread, one answer
             extraction.sift.max_num_features = cfg.max_features
             extraction.sift.peak_threshold = cfg.peak_threshold
-            pycolmap.extract_features(database, images_dir, image_names=[name],
-                                      camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+            mode = pycolmap.CameraMode.SINGLE if len(cams) > 1 else pycolmap.CameraMode.PER_IMAGE
+            pycolmap.extract_features(database, images_dir, image_names=[f"{c}.png" for c in cams],
+                                      camera_mode=mode, reader_options=reader,
                                       extraction_options=extraction, device=pycolmap.Device.cpu)
+        shared_units = [u for u, cams in units.items() if len(cams) > 1]
+        if shared_units:
+            ctx.say(f"one lens estimated for {', '.join(f'{u} ({len(units[u])} cameras)' for u in shared_units)} "
+                    "(cameras[].intrinsics_group)")
         refine = cfg.refine_intrinsics or len(intrinsics) < len(names)
+        largest = max((len(units[u]) for u in shared_units), default=0)
+        if refine and cfg.principal_point_min_views and largest >= cfg.principal_point_min_views:
+            refine = PRINCIPAL_POINT
+            ctx.say(f"the principal point of the shared lens is refined too ({largest} photos; "
+                    f"principal_point_min_views = {cfg.principal_point_min_views})")
         if refine and not cfg.refine_intrinsics:
             ctx.say("some cameras have no calibration: their intrinsics are estimated by bundle adjustment")
         pose_source: dict[str, str] = {}
@@ -277,7 +308,7 @@ class Sfm(Stage):
         out = work / "sparse_given"
         out.mkdir(parents=True, exist_ok=True)
         model = pycolmap.triangulate_points(model, database, images_dir, out, options=options,
-                                            refine_intrinsics=refine)
+                                            refine_intrinsics=bool(refine))
         checks = {model.images[i].name[:-4]: c for i, c in poses.image_residuals(model).items()}
         bad = poses.contradicted(checks)
         for cam_id, why in sorted(bad.items()):
@@ -444,11 +475,11 @@ class Sfm(Stage):
         options.min_model_size = min(3, n_images)
         options.mapper.abs_pose_min_num_inliers = cfg.min_inliers
         options.mapper.init_min_num_inliers = max(2 * cfg.min_inliers, 30)
-        options.ba_refine_focal_length = refine
-        options.ba_refine_extra_params = refine
-        options.ba_refine_principal_point = False
-        options.mapper.abs_pose_refine_focal_length = refine
-        options.mapper.abs_pose_refine_extra_params = refine
+        options.ba_refine_focal_length = bool(refine)
+        options.ba_refine_extra_params = bool(refine)
+        options.ba_refine_principal_point = refine == PRINCIPAL_POINT
+        options.mapper.abs_pose_refine_focal_length = bool(refine)
+        options.mapper.abs_pose_refine_extra_params = bool(refine)
         ctx.say(f"incremental mapping ({'refining' if refine else 'holding'} intrinsics)")
         return pycolmap.incremental_mapping(database, images_dir, out, options)
 

@@ -287,14 +287,15 @@ def test_a_photo_of_the_wrong_size_fails_naming_it(tiny_capture, tmp_path, capfd
 
 @pytest.mark.parametrize("change, hint", [
     ({"squares_x": 6}, "squares_x"),
-    ({"squares_x": 5, "squares_y": 7}, "squares_x"),
+    # Turned: recognised from the photos, but refused as the board's stage poses use its frame.
+    ({"squares_x": 5, "squares_y": 7}, "board: the photos show a 7x5 board"),
     ({"dictionary": "DICT_5X5_100"}, "dictionary"),
 ])
 def test_a_wrong_board_spec_is_refused_with_a_hint(tiny_capture, tmp_path, capfd, change, hint):
     cap = subset_capture(tiny_capture, tmp_path / "cap", ["cam00"], lambda m: m["board"].update(change))
     assert run_cli(cap, tmp_path / "work") == 2
     line = error_line(capfd.readouterr().err)
-    assert "camera cam00" in line and hint in line
+    assert ("camera cam00" in line or "stage_poses" in line) and hint in line
     assert "nan" not in line.lower()
 
 

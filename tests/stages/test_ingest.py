@@ -139,3 +139,34 @@ def test_decode_errors_say_why(tmp_path):
     (tmp_path / "y.dng").write_bytes(b"not a raw file at all" * 10)
     with pytest.raises(ImageDecodeError, match="not a readable RAW file"):
         decode_image(tmp_path / "y.dng")
+
+
+def test_background_level_and_spread_are_measured_on_the_border():
+    """Hand-made brightest-shot images, 100x100, border band 4 px: a dark stage with a garment
+    reaching the bottom edge, and the same garment on a grey backdrop."""
+    from stages.ingest import IngestConfig, classify_background
+
+    cfg = IngestConfig()
+    dark = np.zeros((100, 100), np.float32)
+    dark[30:100, 30:70] = 0.8  # the garment, touching the bottom border
+    out = classify_background(dark, cfg)
+    # Band: 1536 pixels, 4 x 40 = 160 of them garment (10.4 %): median 0, 90th percentile 0.8.
+    assert out == {"kind": "dark", "level": 0.0, "spread": 1.0}
+    grey = dark.copy()
+    grey[dark == 0] = 0.2
+    out = classify_background(grey, cfg)
+    assert out["kind"] == "lit" and out["level"] == pytest.approx(0.25) and out["spread"] == pytest.approx(0.75)
+    assert classify_background(grey, IngestConfig(background="dark"))["kind"] == "dark"
+    assert classify_background(np.zeros((10, 10), np.float32), cfg)["kind"] == "dark"
+
+
+def test_estimated_masks_fill_small_holes_and_keep_large_ones():
+    from stages.ingest import IngestConfig, estimate_mask
+
+    lum = np.zeros((200, 200), np.float32)
+    lum[20:180, 20:180] = 1.0
+    lum[50:53, 50:53] = 0.0     # 9 pixels < 0.001 x 40000 = 40: filled
+    lum[100:110, 100:110] = 0.0  # 100 pixels: a real gap, kept
+    mask = estimate_mask(lum, IngestConfig())
+    assert mask[51, 51] and not mask[105, 105]
+    assert mask.sum() == 160 * 160 - 100

@@ -1,0 +1,112 @@
+"""Real multi-view photos: the Middlebury temple of the corpus (16 photos with published poses,
+tests/data/real/middlebury_temple), imported with `pipeline init` and posed by sfm with its
+defaults; compared with COLMAP's defaults (pycolmap) on the same photos, run here."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.manifest import load_manifest
+from pipeline.registry import default_registry
+from tests.stages.conftest import stage_dir
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "real" / "middlebury_temple"
+
+
+def _reference() -> dict:
+    return json.loads((DATA / "ground_truth" / "cameras.json").read_text())
+
+
+def _rotation_errors(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: dict) -> np.ndarray:
+    """Per camera, the angle (deg) between its rotation and the reference's after the similarity
+    that best maps its camera centres onto the reference's (Umeyama)."""
+    ids = sorted(poses)
+    est = np.array([-poses[k][0].T @ poses[k][1] for k in ids])
+    dst = np.array([ref[k]["center"] for k in ids])
+    mu_e, mu_d = est.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((dst - mu_d).T @ (est - mu_e))
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R_align = U @ S @ Vt  # est frame → reference frame
+    out = []
+    for k in ids:
+        R = poses[k][0] @ R_align.T
+        cos = (np.trace(np.array(ref[k]["R"]).T @ R) - 1) / 2
+        out.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def ours(tmp_path_factory):
+    root = tmp_path_factory.mktemp("temple")
+    capture = root / "cap"
+    assert main(["init", str(DATA / "images"), "--out", str(capture), "--ground-truth", str(DATA / "ground_truth")],
+                registry=default_registry()) == 0
+    work = root / "work"
+    assert main(["run", str(capture), "--work", str(work), "--only", "ingest,sfm"], registry=default_registry()) == 0
+    return capture, work
+
+
+@pytest.fixture(scope="module")
+def colmap_defaults(tmp_path_factory):
+    """COLMAP's defaults on the same photos: one SIMPLE_RADIAL camera, exhaustive matching,
+    incremental mapping, the largest model."""
+    import pycolmap
+
+    root = tmp_path_factory.mktemp("temple_colmap")
+    db = root / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    pycolmap.extract_features(db, DATA / "images", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    models = pycolmap.incremental_mapping(db, DATA / "images", root / "sparse")
+    model = max(models.values(), key=lambda m: m.num_reg_images())
+    poses = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        pose = image.cam_from_world()
+        poses[image.name.rsplit(".", 1)[0]] = (np.array(pose.rotation.matrix()), np.array(pose.translation))
+    return poses, model.num_points3D()
+
+
+def test_init_makes_one_camera_per_photo_sharing_a_lens(ours):
+    capture, _ = ours
+    m = load_manifest(capture).manifest
+    assert len(m.cameras) == 16 and {c.intrinsics_group for c in m.cameras} == {"lens"}
+    assert {s.pattern for s in m.shots} == {"photo"}
+
+
+def test_every_real_photo_registers_at_least_as_accurately_as_colmap_defaults(ours, colmap_defaults):
+    """Measured: COLMAP defaults register 13 of 16 (1230 points, median 0.85°, max 1.28°); the stage
+    all 16 (2371 points, median 0.49°, max 1.45°), the shared lens's principal point refined."""
+    _, work = ours
+    cameras = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
+    assert all(c["registered"] for c in cameras.values()) and len(cameras) == 16
+    poses = {k: (np.array(c["R"]), np.array(c["t"])) for k, c in cameras.items()}
+    ref = _reference()
+    mine = _rotation_errors(poses, ref)
+    base_poses, base_points = colmap_defaults
+    base = _rotation_errors(base_poses, ref)
+    assert np.median(mine) <= np.median(base), (np.median(mine), np.median(base))
+    common = sorted(base_poses)
+    on_common = _rotation_errors({k: poses[k] for k in common}, ref)
+    assert on_common.max() <= base.max(), (on_common.max(), base.max())
+    metrics = json.loads((stage_dir(work, "sfm") / "_record.json").read_text())["metrics"]
+    assert metrics["sfm.points3d"] >= 0.8 * base_points
+    assert metrics["sfm.rot_err_deg_median"] == pytest.approx(np.median(mine), abs=1e-6)
+    # One lens for the 16 photos, close to the reference's focal length (fx 1520.4, fy 1525.9).
+    focal = {round(c["fx"], 6) for c in cameras.values()}
+    assert len(focal) == 1 and abs(focal.pop() - 1523) / 1523 < 0.05
+
+
+def test_ingest_sees_the_temples_dark_background(ours):
+    _, work = ours
+    index = json.loads((stage_dir(work, "ingest") / "index.json").read_text())
+    kinds = {e["background"]["kind"] for e in index["cameras"].values()}
+    assert kinds == {"dark"}
+    assert all(e["mask_source"].startswith("estimated") for e in index["cameras"].values())
