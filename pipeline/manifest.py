@@ -239,6 +239,19 @@ class Split(_Model):
     test_patterns: tuple[Id, ...] = ()
 
 
+class Region(_Model):
+    """An axis-aligned box around the garment in the stage frame (length unit)."""
+
+    lo: Vec3
+    hi: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not all(a < b for a, b in zip(self.lo, self.hi)):
+            raise ValueError(f"region.lo {list(self.lo)} must be below region.hi {list(self.hi)} on every axis")
+        return self
+
+
 class Manifest(_Model):
     schema_version: int
     name: str
@@ -251,6 +264,8 @@ class Manifest(_Model):
     materials: tuple[Material, ...] = ()
     shots: tuple[Shot, ...] = Field(min_length=1)
     split: Split = Split()
+    region: Region | None = Field(default=None, description="box around the garment in the stage frame; bounds "
+                                  "mesh's depth search where there are no garment masks")
     ground_truth: RelPath | None = Field(default=None, description="folder of ground truth (synthetic captures)")
 
 

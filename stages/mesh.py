@@ -172,7 +172,9 @@ class Mesh(Stage):
         m = capture.manifest
         files = ground_truth_files(capture, ("cameras.json", "scene.json", "mesh.ply"))
         return StageInputs(files=tuple(files), manifest={"ground_truth": m.ground_truth,
-                                                          "test_patterns": sorted(m.split.test_patterns)})
+                                                          "test_patterns": sorted(m.split.test_patterns),
+                                                          "region": m.region.model_dump(mode="json") if m.region
+                                                          else None})
 
     def run(self, ctx: StageContext) -> StageResult:
         import open3d as o3d
@@ -206,10 +208,16 @@ class Mesh(Stage):
         if unmasked:
             # No garment masks (a lit background): the search is bounded by the sparse points' box
             # instead of a visual hull, and each ray searches all of its depth inside that box.
-            hull = self._region_box(sfm, cfg)
+            region = ctx.capture.manifest.region
+            in_stage = cams_doc.get("frame", {}).get("kind") == "stage"
+            if region is not None and not in_stage:
+                ctx.skip_substep("the manifest's region", "it is given in the stage frame, and sfm's poses are in "
+                                 "a normalised frame (give board stage poses or extrinsics)")
+            use_region = region is not None and in_stage
+            hull = self._region_box(sfm, cfg, (region.lo, region.hi) if use_region else None)
+            what = "the manifest's region" if use_region else "the sparse points' box"
             ctx.say(f"no garment masks for {len(unmasked)} of {len(ids)} cameras (lit background): depths searched "
-                    f"inside the sparse points' box ({', '.join(f'{x:.3g}' for x in hull.hi - hull.lo)}) instead "
-                    "of a visual hull")
+                    f"inside {what} ({' x '.join(f'{x:.3g}' for x in hull.hi - hull.lo)}) instead of a visual hull")
         else:
             hull = self._hull(ctx, sfm, views, cfg, device)
         lo, hi = hull.occupied_bounds()
@@ -522,21 +530,25 @@ class Mesh(Stage):
         return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device)
 
     @staticmethod
-    def _region_box(sfm, cfg):
-        """A full hull over the sparse points' box (2-98 % per axis, grown by a tenth): the region
-        of interest when there are no masks."""
-        from . import mvs
-
+    def _region_box(sfm, cfg, region=None):
+        """A full hull over the region of interest when there are no masks: the manifest's region
+        (lo, hi) when given, else the sparse points' box (2-98 % per axis, grown by a tenth)."""
         import pycolmap
 
-        rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
-        pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
-        if len(pts) < 20:
-            raise StageInputError(f"mesh: without garment masks the search region comes from the sparse points, and "
-                                  f"sfm triangulated only {len(pts)}; give cameras[].mask in capture.yaml")
-        p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
-        pad = 0.1 * (p_hi - p_lo).max()
-        lo, hi = p_lo - pad, p_hi + pad
+        from . import mvs
+
+        if region is not None:
+            lo, hi = np.asarray(region[0], np.float64), np.asarray(region[1], np.float64)
+        else:
+            rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
+            pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+            if len(pts) < 20:
+                raise StageInputError(f"mesh: without garment masks the search region comes from the sparse points, "
+                                      f"and sfm triangulated only {len(pts)}; give cameras[].mask or region in "
+                                      "capture.yaml")
+            p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+            pad = 0.1 * (p_hi - p_lo).max()
+            lo, hi = p_lo - pad, p_hi + pad
         voxel = float((hi - lo).max() / cfg.hull_resolution)
         dims = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 1)
         return mvs.Hull(occupancy=np.ones((dims[2], dims[1], dims[0]), bool), lo=lo, voxel=voxel)
