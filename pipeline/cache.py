@@ -21,6 +21,8 @@ from typing import Any
 from .fsutil import atomic_write_json, canonical_json, fsync_dir, sha256_file, sha256_text
 
 RECORD_NAME = "_record.json"
+VERIFIED_NAME = "_verified.json"
+"""Beside the record: each output file's size, mtime, inode and the digest it last matched."""
 RECORD_FORMAT = 1
 KEY_DIR_LENGTH = 16
 
@@ -120,21 +122,36 @@ class WorkStore:
             return CacheLookup(None, f"{folder / RECORD_NAME} is unreadable ({exc})")
         if record.get("format") != RECORD_FORMAT or record.get("key") != key:
             return CacheLookup(None, f"{folder / RECORD_NAME} belongs to another key or format")
+        # Each file's digest is checked against the record; a file whose size, mtime and inode are
+        # those it had when last found intact is not read again (as for capture files).
+        verified, written_ns = _read_verified(folder)
+        fresh: dict[str, list] = {}
         for rel, (size, digest) in sorted(record.get("files", {}).items()):
             path = folder / rel
             try:
-                actual_size = path.stat().st_size
+                st = path.stat()
             except OSError:
                 problem = f"{path} is missing"
                 break
-            if actual_size != size:
-                problem = f"{path} has {actual_size} bytes, expected {size}"
+            if st.st_size != size:
+                problem = f"{path} has {st.st_size} bytes, expected {size}"
                 break
+            stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+            known = verified.get(rel)
+            # A stamp counts only for a file last modified well before it was recorded (as git's
+            # racily-clean check): a write in the same timestamp tick would keep size and mtime.
+            if known is not None and known[:3] == stamp and known[3] == digest and \
+                    st.st_mtime_ns < written_ns - RACY_NS:
+                fresh[rel] = known
+                continue
             if sha256_file(path) != digest:
                 problem = f"{path} content changed"
                 break
+            fresh[rel] = [*stamp, digest]
         if problem:
             return CacheLookup(None, f"cached output corrupt: {problem}")
+        if fresh != verified:
+            _write_verified(folder, fresh)
         return CacheLookup(record, None)
 
     def latest_record(self, stage: str) -> dict | None:
@@ -168,10 +185,13 @@ class WorkStore:
         """Seal `tmp` (hash every file into the record) and rename it into place."""
         files = {}
         for path in sorted(tmp.rglob("*")):
-            if path.is_file() and path.name != RECORD_NAME:
+            if path.is_file() and path.name not in (RECORD_NAME, VERIFIED_NAME):
                 files[path.relative_to(tmp).as_posix()] = [path.stat().st_size, sha256_file(path)]
         record = {**record, "format": RECORD_FORMAT, "key": key, "files": files}
         atomic_write_json(tmp / RECORD_NAME, record)
+        # Renaming the folder keeps each file's inode and mtime: the first cached run reads none.
+        _write_verified(tmp, {rel: [(st := (tmp / rel).stat()).st_size, st.st_mtime_ns, st.st_ino, digest]
+                              for rel, (_, digest) in files.items()})
         final = self.stage_dir(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():
@@ -185,3 +205,22 @@ class WorkStore:
             os.rename(tmp, final)
         fsync_dir(final.parent)
         return final
+
+
+RACY_NS = 1_000_000_000
+"""Files modified less than this before their stamps were recorded are hashed again."""
+
+
+def _read_verified(folder: Path) -> tuple[dict[str, list], int]:
+    try:
+        loaded = json.loads((folder / VERIFIED_NAME).read_text())
+        return dict(loaded["files"]), int(loaded["written_ns"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}, 0
+
+
+def _write_verified(folder: Path, entries: dict[str, list]) -> None:
+    try:
+        atomic_write_json(folder / VERIFIED_NAME, {"written_ns": time.time_ns(), "files": entries})
+    except OSError:  # a read-only work dir only costs re-hashing next time
+        pass

@@ -61,6 +61,7 @@ class FileHashCache:
     def __init__(self, path: Path):
         self.path = path
         self._entries: dict[str, list] = {}
+        self._seen: dict[str, tuple[list, str]] = {}
         self._dirty = False
         try:
             loaded = json.loads(path.read_text())
@@ -70,15 +71,20 @@ class FileHashCache:
             pass
 
     def digest(self, path: Path) -> str:
-        key = str(path.resolve())
         st = path.stat()
         stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+        seen = self._seen.get(str(path))
+        if seen is not None and seen[0] == stamp:  # the same path again: no resolve()
+            return seen[1]
+        key = str(path.resolve())
         entry = self._entries.get(key)
         if entry and entry[:3] == stamp:
-            return entry[3]
-        digest = sha256_file(path)
-        self._entries[key] = [*stamp, digest]
-        self._dirty = True
+            digest = entry[3]
+        else:
+            digest = sha256_file(path)
+            self._entries[key] = [*stamp, digest]
+            self._dirty = True
+        self._seen[str(path)] = (stamp, digest)
         return digest
 
     def save(self) -> None:

@@ -39,9 +39,8 @@ import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-import cv2
 import numpy as np
 from pydantic import Field
 
@@ -49,6 +48,9 @@ from pipeline.config import option
 from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 from stages.imaging import ImageDecodeError, decode_image, luminance, to_display_u8
+
+if TYPE_CHECKING:
+    import cv2
 
 GT_CAMERAS = "cameras.json"
 EDGE_ON_MARKER_TILT_DEG = 65.0
@@ -60,10 +62,20 @@ ASYMMETRY = 0.2
 """Largest mean difference between opposite points on the ring around a corner, as a fraction of
 the ring's contrast, for it to count as a chessboard X-junction."""
 DISTORTION_FLAGS = {
-    "k1k2": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
-    "k1k2p1p2": cv2.CALIB_FIX_K3,
-    "k1k2p1p2k3": 0,
+    "k1k2": ("CALIB_FIX_K3", "CALIB_ZERO_TANGENT_DIST"),
+    "k1k2p1p2": ("CALIB_FIX_K3",),
+    "k1k2p1p2k3": (),
 }
+"""The OpenCV calibration flags (names) that hold each model's other coefficients at 0."""
+
+
+def distortion_flags(model: str) -> int:
+    import cv2
+
+    flags = 0
+    for name in DISTORTION_FLAGS[model]:
+        flags |= getattr(cv2, name)
+    return flags
 
 
 @dataclass(frozen=True)
@@ -357,6 +369,7 @@ class Calibrate(Stage):
 
 def make_board(spec) -> "cv2.aruco.CharucoBoard":
     """The OpenCV board of a manifest `Board` (board frame: x right, y down, z into the board)."""
+    import cv2
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec.dictionary))
     board = cv2.aruco.CharucoBoard((spec.squares_x, spec.squares_y), spec.square_size, spec.marker_size, dictionary)
     if spec.legacy_pattern:
@@ -380,6 +393,7 @@ def describe_layout(spec) -> str:
 
 
 def make_detector(board, cfg: CalibrateConfig) -> "cv2.aruco.CharucoDetector":
+    import cv2
     charuco = cv2.aruco.CharucoParameters()
     charuco.minMarkers = cfg.adjacent_markers
     charuco.tryRefineMarkers = cfg.try_refine_markers
@@ -450,6 +464,7 @@ def refine_corners(lum: np.ndarray, points: np.ndarray, marker_corners: np.ndarr
     only the chessboard X-junction. Corners whose window would cross the image border are
     dropped: the border padding biases them by tenths of a pixel. Corners too close to a marker
     for a 2-pixel window keep the detector's position."""
+    import cv2
     h, w = lum.shape
     image = cv2.GaussianBlur(lum, (0, 0), blur) if blur > 0 else lum
     image = np.ascontiguousarray(image, dtype=np.float32)
@@ -478,6 +493,7 @@ def is_x_junction(image: np.ndarray, points: np.ndarray, radius: np.ndarray, sam
                   min_contrast: float = 0.15, max_asymmetry: float = ASYMMETRY) -> np.ndarray:
     """Whether the image around each point reads bright-dark-bright-dark on a circle of `radius`
     (a chessboard corner) with a Michelson contrast of at least `min_contrast`."""
+    import cv2
     if len(points) == 0:
         return np.zeros(0, bool)
     angles = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
@@ -538,6 +554,7 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
     """Calibrate one camera or shared-lens group from its views (rejecting outliers on the way).
 
     Marks rejected views' `reason`; returns {K, D, rms_px, used, sd}. Raises GroupRefused."""
+    import cv2
     total = len(views)
     usable = [v for v in views if v.reason is None]
     fix = ("add board photos that show at least {mc} ChArUco corners at varied tilts (or give the intrinsics in "
@@ -549,7 +566,7 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
     # Outliers are judged under the tangential model (the richest that does not over-fit the frame
     # corners of a well-covered camera); `auto` picks the final model afterwards.
     model = "k1k2p1p2" if auto else cfg.distortion_model
-    flags = DISTORTION_FLAGS[model]
+    flags = distortion_flags(model)
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     guess = None
     while True:
@@ -652,11 +669,13 @@ def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria):
     PREFERRED_MODEL unless it folds back or is `model_tolerance` worse than the best, else the best
     model whose fit does not fold back. Updates the views' poses to the chosen fit; returns
     (model, K, D, sd, held-out RMS per model)."""
+    import cv2
     n = len(usable)
     folds = min(n, 5)
     held: dict[str, float] = {}
     fits: dict[str, tuple] = {}
-    for name, flags in DISTORTION_FLAGS.items():
+    for name in DISTORTION_FLAGS:
+        flags = distortion_flags(name)
         full = _fit(usable, size, flags, criteria)  # OpenCV's own start (a tangential start can sit in
         # another minimum of a weak set: fx 403 +- 46 px instead of 472 +- 13 on four real photos)
         if full is None:
@@ -698,6 +717,7 @@ def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria):
 
 def _pnp_residuals(v: View, K, D) -> np.ndarray:
     """Corner errors of a photo under intrinsics (K, D) at its best pose for them."""
+    import cv2
     obj, img = v.object_points.astype(np.float64), v.image_points.astype(np.float64)
     try:
         ok, rv, tv = cv2.solvePnP(obj, img, K, D, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -714,6 +734,7 @@ def _pnp_residuals(v: View, K, D) -> np.ndarray:
 
 def _fit(views: list[View], size, flags, criteria, guess=None):
     """calibrateCameraExtended on the views; `guess` (K, D) of a previous fit starts a refit."""
+    import cv2
     obj = [v.object_points.astype(np.float32).reshape(-1, 1, 3) for v in views]
     img = [v.image_points.astype(np.float32).reshape(-1, 1, 2) for v in views]
     K0, D0 = (guess[0].copy(), guess[1].copy()) if guess is not None else (None, None)
@@ -733,6 +754,7 @@ def _fit(views: list[View], size, flags, criteria, guess=None):
 
 
 def _tilt_deg(v: View) -> float | None:
+    import cv2
     if v.rvec is None or not np.isfinite(v.rvec).all():
         return None
     R, _ = cv2.Rodrigues(v.rvec)
@@ -794,6 +816,7 @@ def _distortion_folds(K, D, size) -> str:
 
 
 def _camera_entry(cid: str, group: str | None, size, result: dict, views: list[View]) -> dict:
+    import cv2
     K, D = result["K"], result["D"]
     used = [v for v in views if v.reason is None]
     res = [cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)[0].reshape(-1, 2) - v.image_points for v in used]
@@ -823,6 +846,7 @@ def _manifest_entry(cam) -> dict:
 
 
 def _view_json(v: View) -> dict:
+    import cv2
     out = {"file": v.file, "camera": v.camera, "markers": v.markers, "corners": int(len(v.ids)),
            "corners_dropped": v.corners_dropped,
            "used": v.reason is None, "reason": v.reason, "rms_px": _finite(v.rms_px),
@@ -838,6 +862,7 @@ def _view_json(v: View) -> dict:
 def ground_truth_errors(cam: dict, gt: dict) -> dict:
     """Errors of a calibrated camera against ground truth: focal (relative), principal point and the
     lens model (largest displacement difference over the image, pixels)."""
+    import cv2
     focal = max(abs(cam["fx"] - gt["fx"]) / gt["fx"], abs(cam["fy"] - gt["fy"]) / gt["fy"])
     centre = math.hypot(cam["cx"] - gt["cx"], cam["cy"] - gt["cy"])
     dist_err = None

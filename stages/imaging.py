@@ -11,15 +11,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
 # OpenCV names Bayer codes by a different corner than the sensor pattern: RGGB needs BayerBG.
 # Bilinear: on a RAW 16-camera tiny capture the edge-aware variant was worse (calibration focal
 # error 0.0086 vs 0.0071; SfM registered 9 of 16 vs 16), both behind the PNG capture's 0.0017.
-_BAYER_CODES = {"RGGB": cv2.COLOR_BayerBG2RGB, "BGGR": cv2.COLOR_BayerRG2RGB,
-                "GRBG": cv2.COLOR_BayerGB2RGB, "GBRG": cv2.COLOR_BayerGR2RGB}
+_BAYER_CODES = {"RGGB": "COLOR_BayerBG2RGB", "BGGR": "COLOR_BayerRG2RGB",
+                "GRBG": "COLOR_BayerGB2RGB", "GBRG": "COLOR_BayerGR2RGB"}
 _XYZ_TO_LINEAR_SRGB = np.array([[3.2404542, -1.5371385, -0.4985314],
                                 [-0.9692660, 1.8760108, 0.0415560],
                                 [0.0556434, -0.2040259, 1.0572252]])
@@ -83,6 +82,7 @@ def _to_u16(linear: np.ndarray) -> np.ndarray:
 
 def _read_samples(path: Path) -> np.ndarray:
     """The file's samples as OpenCV decodes them (BGR, 8/16-bit or float), checked complete."""
+    import cv2
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -112,6 +112,7 @@ def _finish_float(image: np.ndarray, encoding: str) -> np.ndarray:
 
 
 def _decode_raw(path: Path) -> np.ndarray:
+    import cv2
     import rawpy
 
     try:
@@ -134,7 +135,7 @@ def _decode_raw(path: Path) -> np.ndarray:
         gains = wb / wb[1]
         gains[3] = gains[3] if gains[3] > 0 else gains[1]
         linear = linear * gains[colors]
-    code = _BAYER_CODES[pattern]
+    code = getattr(cv2, _BAYER_CODES[pattern])
     scaled = np.clip(linear, 0.0, 1.0) * 65535.0
     rgb = cv2.demosaicing(np.round(scaled).astype(np.uint16), code).astype(np.float32) / 65535.0
     if np.isfinite(cam_xyz).all() and abs(np.linalg.det(cam_xyz)) > 1e-9:

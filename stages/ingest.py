@@ -23,7 +23,6 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-import cv2
 import numpy as np
 
 from pydantic import Field
@@ -98,6 +97,7 @@ class Ingest(Stage):
         return StageInputs(files=tuple(dict.fromkeys(files)), manifest=part)
 
     def run(self, ctx: StageContext) -> StageResult:
+        import cv2
         capture, cfg = ctx.capture, ctx.config
         (ctx.out_dir / "shots").mkdir()
         (ctx.out_dir / "masks").mkdir()
@@ -169,6 +169,7 @@ class Ingest(Stage):
 
     def _finish_camera(self, ctx: StageContext, job: _Camera, cfg: IngestConfig) -> tuple[dict, np.ndarray]:
         """Background, mask, per-shot garment levels and the best-lit shot of one decoded camera."""
+        import cv2
         cam, records = job.cam, job.records
         background = classify_background(job.lum_max, cfg)
         if cam.mask:
@@ -233,11 +234,13 @@ SUMMARY_PIXELS = 16384
 
 def luminance_u16(image: np.ndarray) -> np.ndarray:
     """Linear luminance in [0, 1] (float32) of a uint16 linear RGB image."""
+    import cv2
     weights = np.array([[0.2126, 0.7152, 0.0722]], np.float32) / np.float32(ARRAY_SCALE)
     return cv2.transform(image.astype(np.float32), weights)
 
 
 def _summary_image(lum: np.ndarray) -> np.ndarray:
+    import cv2
     h, w = lum.shape
     s = max(1.0, float(np.sqrt(h * w / SUMMARY_PIXELS)))
     if s <= 1.0:
@@ -274,6 +277,7 @@ def classify_background(lum_max: np.ndarray, cfg: IngestConfig) -> dict:
 
 def estimate_mask(lum_max: np.ndarray, cfg: IngestConfig) -> np.ndarray:
     """Garment = brighter than the dark stage in at least one shot, cleaned up morphologically."""
+    import cv2
     level = float(np.percentile(lum_max, 99.5))
     if level <= 0:
         return np.zeros(lum_max.shape, bool)

@@ -29,7 +29,6 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from pipeline.config import option, runtime_option
@@ -461,6 +460,7 @@ class Mesh(Stage):
     @staticmethod
     def _load_view(ingest, entry: dict, cam: dict, patterns: list[str], cfg: MeshConfig):
         """Undistorted, resized matching channels (square root of luminance), mask and colour."""
+        import cv2
         from .mvs import View, scaled_intrinsics
 
         shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
@@ -593,6 +593,7 @@ def garment_level(view) -> float:
 def _to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:
     """Resample an undistorted, resized depth map onto the original (distorted) pixel grid
     (nearest neighbour, so invalid pixels never blend into valid ones)."""
+    import cv2
     W, H = orig["width"], orig["height"]
     us, vs = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     pts = np.stack([us.ravel(), vs.ravel()], axis=1).reshape(-1, 1, 2)

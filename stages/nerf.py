@@ -42,25 +42,36 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import cv2
 import numpy as np
-import torch
 
 from pipeline.config import config_to_dict, option, runtime_option
 from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from .ground_truth import ground_truth_files
-from .radiance.data import LightTable, pattern_lights, pattern_matrix
-from .radiance.field import FieldSpec, GarmentField
-from .radiance.metrics import Lpips, flicker, mse, psnr, ssim, to_display
-from .radiance.model_io import load_model, save_model, swap_material
-from .radiance.train import TrainSettings, build_training_set, material_usage, render_view, train
-from .raycast import MeshCaster
 
-__all__ = ["Nerf", "NerfConfig", "load_model", "save_model", "swap_material", "render_view", "GarmentField"]
+if TYPE_CHECKING:
+    import torch
+
+    from .radiance.data import LightTable
+    from .radiance.train import TrainSettings
+
+# torch and the radiance modules load when a nerf runs, not when the pipeline plans: a cached
+# run stays quick. Their public names are still reachable from here.
+_REEXPORTS = {"load_model": "model_io", "save_model": "model_io", "swap_material": "model_io",
+              "render_view": "train", "GarmentField": "field"}
+__all__ = ["Nerf", "NerfConfig", *_REEXPORTS]
+
+
+def __getattr__(name: str):
+    if name in _REEXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(f"stages.radiance.{_REEXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 @dataclass(frozen=True)
 class NerfConfig:
@@ -202,12 +213,14 @@ class NerfConfig:
 
 
 def _device(cfg) -> str:
+    import torch
     if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
         return "cuda"
     return "cpu"
 
 
 def settings_from_config(cfg: NerfConfig, device: str) -> TrainSettings:
+    from .radiance.train import TrainSettings
     keys = ("steps", "batch_rays", "patch", "samples", "shell_rel", "mesh_guided", "uniform_samples", "lr", "lr_grid",
             "lr_final_ratio", "loss_space", "w_opacity", "w_distortion", "w_texture", "w_normals", "w_temporal",
             "w_assign_entropy", "w_saturation", "seed", "checkpoint_every", "mixed_precision")
@@ -218,6 +231,8 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
     """The small fixed swatch encoder: per swatch photo, linear colour mean and spread, texture
     energy (gradient magnitude) at two scales and chroma, whitened across the materials and
     projected to `dim` by a seeded random matrix. Missing swatches get zeros."""
+    import cv2
+    import torch
     stats = []
     for p in paths:
         if p is None:
@@ -277,6 +292,12 @@ class Nerf(Stage):
     # ------------------------------------------------------------------------------------------
 
     def run(self, ctx: StageContext) -> StageResult:
+        import torch
+        from .radiance.data import LightTable, pattern_lights, pattern_matrix
+        from .radiance.field import FieldSpec, GarmentField
+        from .radiance.model_io import save_model
+        from .radiance.train import build_training_set, material_usage, train
+        from .raycast import MeshCaster
         from stages.cameras import posed_cameras
 
         cfg: NerfConfig = ctx.config
@@ -401,6 +422,7 @@ class Nerf(Stage):
 
     @staticmethod
     def _dynamic_lights(capture) -> LightTable | None:
+        from .radiance.data import LightTable
         dyn = sorted((s.time, s.pattern) for s in capture.manifest.shots if s.time is not None)
         ids = []
         for _, p in dyn:
@@ -434,6 +456,10 @@ class Nerf(Stage):
 
     def _evaluate(self, ctx, model, s, caster, cams_doc, index, test_cams, train_cams, half_width, shadow_offset,
                   margin) -> dict:
+        import cv2
+        from .radiance.data import LightTable, pattern_lights, pattern_matrix
+        from .radiance.metrics import Lpips, flicker, mse, psnr, ssim, to_display
+        from .radiance.train import render_view
         capture, cfg = ctx.capture, ctx.config
         renders = ctx.out_dir / "renders"
         renders.mkdir()
@@ -554,6 +580,7 @@ class Nerf(Stage):
 
     @staticmethod
     def _gt_image(ctx, gt_dir, cam_id, name):
+        import cv2
         rel = f"{gt_dir}/views/{cam_id}/{name}" if gt_dir else None
         if rel is None or rel not in ctx.declared_inputs:
             return None

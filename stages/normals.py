@@ -35,8 +35,8 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
 from pipeline.config import option
@@ -46,7 +46,9 @@ from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 from . import photometric as ps
 from .cameras import posed_cameras
 from .ground_truth import NORMAL_FILES, REFERENCE_FILE, ground_truth_files, material_kinds, normal_references
-from .raycast import MeshCaster, camera_rays
+
+if TYPE_CHECKING:
+    from .raycast import MeshCaster
 
 ESTIMATORS = ("ls", "robust", "mesh", "fused")
 THRESHOLDS = (11.25, 22.5, 30.0)
@@ -161,6 +163,7 @@ class ViewResult:
 
 def _fill_range(t_map: np.ndarray, have: np.ndarray, fallback: float) -> np.ndarray:
     """Ray lengths where the mesh was missed, from the nearest pixel where it was hit."""
+    import cv2
     if not have.any():
         return np.full(t_map.shape, fallback)
     _, labels = cv2.distanceTransformWithLabels((~have).astype(np.uint8), cv2.DIST_L2, 5,
@@ -183,6 +186,7 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
     their mesh normal with mesh confidence 0. Without a mesh (`caster` None) every pixel is such
     a pixel, its point at camera depth `depth`, and robust PS takes its own first pass as the prior
     of a second (lights near that normal's mirror direction of the view are dropped)."""
+    from .raycast import camera_rays
     h, w = mask.shape
     origins, dirs = camera_rays({**cam, "width": w, "height": h})
     origin = origins[0]
@@ -309,6 +313,8 @@ class Normals(Stage):
         return StageInputs(files=tuple(files), manifest=part)
 
     def run(self, ctx: StageContext) -> StageResult:
+        import cv2
+        from .raycast import MeshCaster
         cfg: NormalsConfig = ctx.config
         capture = ctx.capture
         ingest = ctx.upstream["ingest"]

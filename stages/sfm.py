@@ -27,7 +27,6 @@ import shutil
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-import cv2
 import numpy as np
 from pydantic import Field
 
@@ -138,6 +137,7 @@ class Sfm(Stage):
         return StageInputs(files=tuple(files), manifest=part)
 
     def run(self, ctx: StageContext) -> StageResult:
+        import cv2
         import pycolmap
 
         cfg = ctx.config
@@ -260,6 +260,7 @@ class Sfm(Stage):
     @staticmethod
     def _feature_image(ingest, entry: dict, cfg: SfmConfig) -> tuple[np.ndarray, np.ndarray, float]:
         """The 8-bit image a camera gives to SIFT, its mask, and the scale from the shot's size."""
+        import cv2
         shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
         if cfg.feature_image == "median":
             image = np.median(shots, axis=0).astype(np.float32) / 65535.0
@@ -364,6 +365,7 @@ class Sfm(Stage):
     def _single_camera(self, ctx, index, intrinsics, intr_source, given) -> StageResult:
         """One camera: nothing to match. Its pose is the given one, else the identity (its own
         axes are the stage frame); its intrinsics the calibrated or given ones, else a guess."""
+        import cv2
         import pycolmap
 
         (cam_id, entry), = index["cameras"].items()
@@ -494,6 +496,7 @@ class Sfm(Stage):
         the image, which the garment's features do not, and that pins the rotation-translation
         trade-off a narrow field of view leaves loose. None when fewer than 3 registered cameras
         see a posed board."""
+        import cv2
         cfg: SfmConfig = ctx.config
         calib = ctx.upstream.get("calibrate")
         if calib is None or not calib.available:

@@ -18,40 +18,20 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal
 
-import cv2
 import numpy as np
-import torch
 
 from pipeline.config import option, runtime_option
 from pipeline.errors import StageInputError, UsageError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from ..ground_truth import ground_truth_files
-from ..radiance.data import LightTable, pattern_lights, pattern_matrix
-from ..radiance.metrics import mse, psnr, to_display
-from ..radiance.model_io import load_model
-from ..raycast import MeshCaster, camera_rays
-from .bench import run_one
-from .camera_path import StaticCamera, make_camera_path, parse_size, scaled_camera
-from .realtime import (
-    MODES,
-    GeometryPass,
-    NeuralPass,
-    Renderer,
-    pick_device,
-    summarise,
-)
-from .student import (
-    DistilData,
-    Student,
-    StudentSpec,
-    distil,
-    load_student,
-    save_student,
-)
-from .timeline import FrameLights, builtin_timeline, capture_intensities, load_timeline
+
+if TYPE_CHECKING:
+    from ..radiance.data import LightTable
+    from .student import DistilData
+    from .timeline import FrameLights
 
 __all__ = ["Render", "RenderConfig"]
 
@@ -108,6 +88,8 @@ class _Ctx:
 
 
 def _frame_of_pattern(capture, pattern: str) -> FrameLights:
+    from .timeline import FrameLights
+    from ..radiance.data import LightTable, pattern_lights, pattern_matrix
     ids = pattern_lights(capture, [pattern])
     return FrameLights(LightTable.from_capture(capture, ids), pattern_matrix(capture, [pattern], ids)[0])
 
@@ -137,6 +119,8 @@ class Render(Stage):
 
     @staticmethod
     def _load(capture, upstream, device):
+        from ..radiance.model_io import load_model
+        from ..raycast import MeshCaster
         from stages.cameras import posed_cameras
 
         nerf = upstream.get("nerf")
@@ -153,6 +137,12 @@ class Render(Stage):
     # -- the stage ---------------------------------------------------------------------------
 
     def run(self, ctx: StageContext) -> StageResult:
+        from .camera_path import parse_size
+        from .realtime import pick_device
+        from .student import Student, StudentSpec, distil, save_student
+        from .timeline import builtin_timeline
+        import torch
+        from ..radiance.data import LightTable, pattern_lights
         cfg: RenderConfig = ctx.config
         capture = ctx.capture
         torch.set_num_threads(cfg.neural_threads if cfg.neural_threads > 0 else max(1, ctx.threads))
@@ -231,6 +221,11 @@ class Render(Stage):
 
     @staticmethod
     def _distil_set(model, extra, caster, cams_doc, cams, lights: LightTable, scale, device, chunk=16384) -> DistilData:
+        from .camera_path import scaled_camera
+        from .student import DistilData
+        import torch
+
+        from ..raycast import camera_rays
         cols = {k: [] for k in ("origins", "dirs", "t_hit", "normals", "prim", "uv", "near", "far", "h", "acc", "depth",
                                 "vis", "resp")}
         samples = extra["samples"] if extra.get("mesh_guided", True) else extra["uniform_samples"]
@@ -275,6 +270,10 @@ class Render(Stage):
                           responses=cat["resp"])
 
     def _evaluate(self, ctx, model, extra, caster, student, cams_doc, index, test_cams, device) -> dict:
+        import cv2
+        from .camera_path import StaticCamera
+        from .realtime import GeometryPass, NeuralPass
+        from ..radiance.metrics import mse, psnr, to_display
         capture = ctx.capture
         test_patterns = set(capture.manifest.split.test_patterns)
         gt_dir = capture.manifest.ground_truth
@@ -338,6 +337,10 @@ class Render(Stage):
         return out
 
     def _benchmark(self, ctx, model, extra, caster, student, cams_doc, cams, timeline, sizes, device, centre) -> list:
+        from .bench import run_one
+        from .camera_path import StaticCamera, make_camera_path, scaled_camera
+        from .realtime import Renderer
+        from .timeline import capture_intensities
         cfg: RenderConfig = ctx.config
         times = timeline.frame_times()
         n = len(times)
@@ -391,6 +394,10 @@ class Render(Stage):
         """Render a lighting timeline along a camera path into a video or numbered frames, and
         a frame-time log; `upstream` maps stage names (sfm, mesh, nerf, and render for the
         student) to their cached outputs. Returns a summary."""
+        from .camera_path import make_camera_path, parse_size
+        from .realtime import MODES, Renderer, pick_device, summarise
+        from .student import load_student
+        from .timeline import capture_intensities, load_timeline
         if mode not in MODES:
             raise UsageError(f"--model {mode}: one of {', '.join(MODES)}")
         wh = None
@@ -460,6 +467,8 @@ class FrameWriter:
                 say("--linear writes 16-bit PNG frames (a video is 8-bit): writing frames to " + str(self.target))
 
     def write(self, index: int, image) -> None:
+        import cv2
+        import torch
         if self.kind == "mp4" and self.video is None:
             h, w = image.shape[:2]
             self.video = cv2.VideoWriter(str(self.target), cv2.VideoWriter_fourcc(*"mp4v"), float(self.fps), (w, h))

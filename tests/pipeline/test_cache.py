@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 
@@ -108,3 +109,31 @@ def test_registry_rejects_cycles_unknown_upstream_and_reserved_names():
         Registry.of([_stage("a", ["ghost"])])
     with pytest.raises(RegistryError, match="taken"):
         Registry.of([_stage("run")])
+
+
+def test_cached_outputs_are_checked_by_stamp_and_an_edit_is_still_caught(tmp_path):
+    """Output files found intact are not read again while size, mtime and inode stay; a file
+    rewritten (same size) is caught, and so is one written in the same timestamp tick as its stamp."""
+    import time
+
+    from pipeline.cache import VERIFIED_NAME, WorkStore
+
+    store = WorkStore(tmp_path / "work")
+    tmp = store.new_temp_dir("s", "k" * 16)
+    (tmp / "out.txt").write_text("abc")
+    old = time.time_ns() - 5_000_000_000
+    os.utime(tmp / "out.txt", ns=(old, old))  # written long before publishing
+    store.publish(tmp, "s", "k" * 16, {"stage": "s"})
+    folder = store.stage_dir("s", "k" * 16)
+    stamps = json.loads((folder / VERIFIED_NAME).read_text())
+    assert stamps["files"]["out.txt"][3] == sha256_file(folder / "out.txt")
+    assert store.lookup("s", "k" * 16).record is not None
+    (folder / "out.txt").write_text("abd")  # same size, new mtime
+    assert "content changed" in store.lookup("s", "k" * 16).problem
+    (folder / "out.txt").write_text("abc")
+    assert store.lookup("s", "k" * 16).record is not None
+    # Same size, same mtime as stamped, written just now: too recent to trust the stamp.
+    st = (folder / "out.txt").stat()
+    (folder / "out.txt").write_text("xyz")
+    os.utime(folder / "out.txt", ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert "content changed" in store.lookup("s", "k" * 16).problem
