@@ -637,7 +637,7 @@ def calibrate_group(views: list[View], board, size: tuple[int, int], cfg: Calibr
                                f"(min_views = {cfg.min_views}; {_reject_summary(views)}); {fix}")
     held_out: dict[str, float] = {}
     if auto:
-        model, K, D, sd, held_out = choose_model(usable, size, cfg, criteria)
+        model, K, D, sd, held_out = choose_model(usable, size, cfg, criteria, fit)
     points = np.concatenate([(cv2.projectPoints(v.object_points, v.rvec, v.tvec, K, D)[0].reshape(-1, 2)
                               - v.image_points) for v in usable])
     rms = float(np.sqrt(np.mean(np.sum(points ** 2, axis=1))))
@@ -663,7 +663,7 @@ px instead of 0.47 px on `small`; on `tiny` k1k2 was 10 % better held out and 2.
 of 1.6 px), as each held-out photo's own pose absorbs part of a principal-point error."""
 
 
-def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria):
+def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria, preferred_fit=None):
     """The distortion model the photos support: each model's corner error on photos left out of
     its fit (up to 5 folds; each left-out photo's pose from its own corners by PnP); then
     PREFERRED_MODEL unless it folds back or is `model_tolerance` worse than the best, else the best
@@ -676,8 +676,11 @@ def choose_model(usable: list[View], size, cfg: CalibrateConfig, criteria):
     fits: dict[str, tuple] = {}
     for name in DISTORTION_FLAGS:
         flags = distortion_flags(name)
-        full = _fit(usable, size, flags, criteria)  # OpenCV's own start (a tangential start can sit in
-        # another minimum of a weak set: fx 403 +- 46 px instead of 472 +- 13 on four real photos)
+        # The preferred model keeps the fit the outlier rejection ended with; the others start as
+        # OpenCV does (from the tangential fit, a weak set can fall into another minimum: fx 403 ±
+        # 46 px instead of 472 ± 13 on four real photos).
+        full = preferred_fit if name == PREFERRED_MODEL and preferred_fit is not None else \
+            _fit(usable, size, flags, criteria)
         if full is None:
             continue
         sq, count = 0.0, 0
