@@ -73,14 +73,18 @@ def _ground_truth_masks(capture) -> dict[str, str]:
 
 @dataclass
 class _Camera:
-    """One camera's ingest in progress: its array, the running per-pixel maximum, its records."""
+    """One camera's ingest in progress: its array, the running per-pixel maximum, its records;
+    finished (index entry, mask IoU) as soon as its last shot is in, its buffers then freed."""
 
     cam: object
     shots: list
-    array: np.ndarray
-    lum_max: np.ndarray
+    array: np.ndarray | None
+    lum_max: np.ndarray | None
     lock: threading.Lock
     records: list
+    remaining: int
+    entry: dict | None = None
+    iou: float | None = None
 
 
 class Ingest(Stage):
@@ -97,7 +101,6 @@ class Ingest(Stage):
         return StageInputs(files=tuple(dict.fromkeys(files)), manifest=part)
 
     def run(self, ctx: StageContext) -> StageResult:
-        import cv2
         capture, cfg = ctx.capture, ctx.config
         (ctx.out_dir / "shots").mkdir()
         (ctx.out_dir / "masks").mkdir()
@@ -113,8 +116,7 @@ class Ingest(Stage):
                 continue
             array = np.lib.format.open_memmap(ctx.out_dir / f"shots/{cam.id}.npy", mode="w+", dtype=np.uint16,
                                               shape=(len(shots), cam.height, cam.width, 3))
-            jobs[cam.id] = _Camera(cam, shots, array, np.zeros((cam.height, cam.width), np.float32),
-                                   threading.Lock(), [None] * len(shots))
+            jobs[cam.id] = _Camera(cam, shots, array, None, threading.Lock(), [None] * len(shots), len(shots))
 
         def shot_work(job: _Camera, i: int) -> None:
             # Decode, convert, store and summarise one shot; nothing of its size outlives the call.
@@ -124,35 +126,41 @@ class Ingest(Stage):
             lum = luminance_u16(image)
             saturated = float((image >= saturation).any(axis=2).mean())
             del image
-            with job.lock:
-                np.maximum(job.lum_max, lum, out=job.lum_max)
             job.records[i] = {"index": i, "file": shot.file, "pattern": shot.pattern, "time": shot.time,
                               "encoding": shot.encoding, "saturated": round(saturated, 6),
                               "_lum": _summary_image(lum)}
+            with job.lock:
+                if job.lum_max is None:
+                    job.lum_max = lum
+                else:
+                    np.maximum(job.lum_max, lum, out=job.lum_max)
+                job.remaining -= 1
+                last = job.remaining == 0
+            if last:  # the camera's full-resolution buffers go now, not when every camera is in
+                job.array.flush()
+                job.array = None
+                job.entry, job.iou = self._finish_camera(ctx, job, cfg, gt_masks.get(job.cam.id))
+                job.lum_max = None
 
+        # Cameras in order, so that only a few are in flight (memory: their per-pixel maxima).
         tasks = [(job, i) for job in jobs.values() for i in range(len(job.shots))]
         # Threads: the decoders, table look-ups and numpy reductions release the GIL.
         with ThreadPoolExecutor(max_workers=max(1, ctx.threads)) as pool:
             futures = [pool.submit(shot_work, job, i) for job, i in tasks]
             for future in ctx.progress(as_completed(futures), total=len(futures), desc="decoding"):
                 future.result()
-            for job in jobs.values():
-                job.array.flush()
-            finished = list(pool.map(lambda job: self._finish_camera(ctx, job, cfg), jobs.values()))
 
         ious, saturated_max, total = [], 0.0, 0
         backgrounds: dict[str, list[str]] = {}
-        for job, (entry, mask) in zip(jobs.values(), finished):
-            cam = job.cam
-            index["cameras"][cam.id] = entry
+        for job in jobs.values():
+            entry = job.entry
+            index["cameras"][job.cam.id] = entry
             total += len(entry["shots"])
             saturated_max = max([saturated_max] + [r["saturated"] for r in entry["shots"]])
-            backgrounds.setdefault(entry["background"]["kind"], []).append(cam.id)
-            if cam.id in gt_masks and entry["mask_source"] != FULL_FRAME:
-                gt = cv2.imread(str(ctx.input_path(gt_masks[cam.id])), cv2.IMREAD_GRAYSCALE) > 127
-                union = np.logical_or(gt, mask).sum()
-                ious.append(float(np.logical_and(gt, mask).sum() / union) if union else 1.0)
-        del jobs, finished
+            backgrounds.setdefault(entry["background"]["kind"], []).append(job.cam.id)
+            if job.iou is not None:
+                ious.append(job.iou)
+        del jobs
         self._say_backgrounds(ctx, index["cameras"], backgrounds)
         (ctx.out_dir / "index.json").write_text(json.dumps(index, indent=1))
         metrics = {"ingest.shots": total, "ingest.cameras": len(index["cameras"]),
@@ -167,8 +175,10 @@ class Ingest(Stage):
             ctx.skip_substep("mask accuracy", "the capture has no ground-truth masks")
         return StageResult(artifacts={"index": "index.json", "shots": "shots", "masks": "masks"}, metrics=metrics)
 
-    def _finish_camera(self, ctx: StageContext, job: _Camera, cfg: IngestConfig) -> tuple[dict, np.ndarray]:
-        """Background, mask, per-shot garment levels and the best-lit shot of one decoded camera."""
+    def _finish_camera(self, ctx: StageContext, job: _Camera, cfg: IngestConfig,
+                       gt_mask: str | None) -> tuple[dict, float | None]:
+        """Background, mask, per-shot garment levels, the best-lit shot and the mask's IoU against
+        `gt_mask` (a ground-truth mask file, if any) of one decoded camera."""
         import cv2
         cam, records = job.cam, job.records
         background = classify_background(job.lum_max, cfg)
@@ -193,7 +203,12 @@ class Ingest(Stage):
         entry = {"width": cam.width, "height": cam.height, "array": f"shots/{cam.id}.npy",
                  "mask": f"masks/{cam.id}.png", "mask_source": source, "background": background,
                  "best_shot": best["index"], "shots": records}
-        return entry, mask
+        iou = None
+        if gt_mask is not None and source != FULL_FRAME:
+            gt = cv2.imread(str(ctx.input_path(gt_mask)), cv2.IMREAD_GRAYSCALE) > 127
+            union = np.logical_or(gt, mask).sum()
+            iou = float(np.logical_and(gt, mask).sum() / union) if union else 1.0
+        return entry, iou
 
     @staticmethod
     def _say_backgrounds(ctx: StageContext, cameras: dict, kinds: dict[str, list[str]]) -> None:

@@ -11,14 +11,19 @@ from pipeline.registry import default_registry
 from tests.stages.conftest import stage_dir
 
 
+def _run_lit(capture, work, capfd) -> str:
+    """The geometry chain with ingest told the background is lit (no refinement sweep); stderr."""
+    code = main(["run", str(capture), "--work", str(work), "--only", "calibrate,ingest,sfm,mesh",
+                 "--set", "ingest.background=lit", "--set", "mesh.refine_scale=0"], registry=default_registry())
+    assert code == 0
+    return capfd.readouterr().err
+
+
 def test_without_masks_sfm_uses_the_full_frame_and_mesh_the_sparse_box(tiny_capture, tmp_path, capfd):
     """tiny with ingest told the background is lit. Measured (with the refinement sweep, not run
     here): Chamfer 0.77 % and F-score 0.74 against 0.25 % and 0.98 with its estimated masks."""
     work = tmp_path / "work"
-    code = main(["run", str(tiny_capture), "--work", str(work), "--only", "calibrate,ingest,sfm,mesh",
-                 "--set", "ingest.background=lit", "--set", "mesh.refine_scale=0"], registry=default_registry())
-    assert code == 0
-    err = capfd.readouterr().err
+    err = _run_lit(tiny_capture, work, capfd)
     assert "a lit background (set: ingest.background = lit)" in err
     assert "depths searched inside the sparse points' box" in err
     assert "skipped hull fill: without garment masks" in err
@@ -44,10 +49,7 @@ def test_the_manifests_region_bounds_the_search_without_masks(tiny_capture, tmp_
 
     capture = posed_capture(tiny_capture, tmp_path / "cap", pose_ids=[], edit=edit)
     work = tmp_path / "work"
-    code = main(["run", str(capture), "--work", str(work), "--only", "calibrate,ingest,sfm,mesh",
-                 "--set", "ingest.background=lit", "--set", "mesh.refine_scale=0"], registry=default_registry())
-    assert code == 0
-    err = capfd.readouterr().err
+    err = _run_lit(capture, work, capfd)
     assert "depths searched inside the manifest's region" in err
     info = json.loads((stage_dir(work, "mesh") / "mesh.json").read_text())
     np.testing.assert_allclose(info["hull"]["lo"], lo, atol=1e-9)

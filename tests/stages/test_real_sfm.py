@@ -13,6 +13,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.manifest import load_manifest
 from pipeline.registry import default_registry
+from stages.geometry import rotation_angle_deg, umeyama
 from tests.stages.conftest import stage_dir
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "real" / "middlebury_temple"
@@ -27,17 +28,8 @@ def _rotation_errors(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: dict)
     that best maps its camera centres onto the reference's (Umeyama)."""
     ids = sorted(poses)
     est = np.array([-poses[k][0].T @ poses[k][1] for k in ids])
-    dst = np.array([ref[k]["center"] for k in ids])
-    mu_e, mu_d = est.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((dst - mu_d).T @ (est - mu_e))
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R_align = U @ S @ Vt  # est frame → reference frame
-    out = []
-    for k in ids:
-        R = poses[k][0] @ R_align.T
-        cos = (np.trace(np.array(ref[k]["R"]).T @ R) - 1) / 2
-        out.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-    return np.array(out)
+    _, R_align, _ = umeyama(est, np.array([ref[k]["center"] for k in ids]))  # est frame → reference
+    return np.array([rotation_angle_deg(np.array(ref[k]["R"]).T @ poses[k][0] @ R_align.T) for k in ids])
 
 
 @pytest.fixture(scope="module")
