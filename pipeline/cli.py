@@ -298,7 +298,7 @@ def report(state: AppState, capture_dir, work_dir, preset, config_file, override
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--size", type=click.Choice(["tiny", "small", "full"]), default="tiny", show_default=True,
-              help="tiny: for CI; small: the reference set for accuracy figures; full: 48 cameras (sizes: README).")
+              help="tiny: for CI; small: the reference set for accuracy figures; full: 48 cameras (sizes: docs/sample.md).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Another seed: another drape, fabrics, lights.")
 @click.option("--raw", is_flag=True, help="Write Bayer DNG files instead of PNG.")
 @click.option("--format", "image_format", type=click.Choice(["png16", "png8"]), default="png16", show_default=True,

@@ -489,7 +489,7 @@ def load_manifest(capture_dir: Path | str) -> "Capture":
     source = str(path)
     if not path.is_file():
         raise ManifestError(source, "", "manifest not found",
-                            "a capture directory needs a capture.yaml (see README, 'Capture format')")
+                            "a capture directory needs a capture.yaml (see docs/capture-format.md)")
     data = load_yaml(path, source)
     if not isinstance(data, dict):
         raise ManifestError(source, "", f"the manifest must be a mapping, got {type(data).__name__}",

@@ -170,11 +170,11 @@ def test_manifest_error_names_file_and_field(tmp_path: Path, manifest: dict):
     assert info.value.source.endswith("capture.yaml")
 
 
-def test_the_readme_example_manifest_is_valid(tmp_path: Path):
+def test_the_documented_example_manifest_is_valid(tmp_path: Path):
     import yaml
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    block = readme.split("## Capture format", 1)[1].split("```yaml\n", 1)[1].split("```", 1)[0]
+    readme = (Path(__file__).resolve().parents[2] / "docs" / "capture-format.md").read_text()
+    block = readme.split("# Capture format", 1)[1].split("```yaml\n", 1)[1].split("```", 1)[0]
     data = yaml.safe_load(block)
     root = tmp_path / "readme_capture"
     (root / "ground_truth").mkdir(parents=True)
