@@ -42,6 +42,9 @@ class Setting:
     name: str
     overrides: tuple[str, ...] = ()
     preset: str = BASE_PRESET
+    peer: bool = False
+    """A peer run through our own stage (its point is a peer's, compared with the stage's first
+    setting): the baseline's model inside our trainer, e.g. a radiance field without lighting."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,10 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("nerf", "steps_100_s4", ("nerf.steps=100", "nerf.samples=4")),
     Setting("nerf", "steps_250_s2", ("nerf.steps=250", "nerf.samples=2")),
     Setting("nerf", "steps_250_s4", ("nerf.steps=250", "nerf.samples=4")),
+    Setting("nerf", "appearance codes, no lighting", NERF_BASE + ("nerf.use_lighting=false", "nerf.appearance_codes=true"),
+            peer=True),
+    Setting("nerf", "curve: fast preset", ("nerf.curve_points=12",)),
+    Setting("nerf", "curve: default preset", ("nerf.curve_points=12",), preset="default"),
     Setting("render", "two_sizes", RENDER_BASE + ('render.resolutions=["128x96","256x192"]',)),
 )
 """The full sweep (on the first size); the other sizes run each stage's first setting."""
@@ -110,6 +117,10 @@ SUBSTEP_POINTS = {
 }
 """Points read from one run's sub-step metrics (the photometric-stereo estimators): time is the
 estimator's own seconds, so they form their own front."""
+
+SUBSTEP_PEERS = {"normals": ("estimator ls", "estimator robust")}
+"""Sub-step points that are a peer and ours: plain least-squares photometric stereo (Woodham) is
+what a user would otherwise run; the peers table compares it with our robust estimator."""
 
 
 def pareto_front(points: Sequence[tuple[float, float]], higher_is_better: bool = False) -> list[int]:
@@ -164,13 +175,16 @@ class Point:
     metric: str = ""
     value: float | None = None
     kind: str = "stage"
-    """'stage' (the stage's run), 'substep' (an estimator inside it) or 'render' (a benchmark run:
-    seconds = median frame time, `frame_ms_p50` of render_bench.json)."""
+    """'stage' (the stage's run), 'substep' (an estimator inside it), 'render' (a benchmark run:
+    seconds = median frame time, `frame_ms_p50` of render_bench.json) or 'peer' (a plain library
+    baseline the stage declares: seconds = its library work's wall time)."""
     key: str | None = None
     error: str | None = None
     incomplete: str | None = None
     """Why the value does not count (e.g. only some cameras registered): never on the front."""
     metrics: dict = field(default_factory=dict)
+    curve: list | None = None
+    """nerf with `curve_points`: the time-to-quality curve of train_log.json ({step, seconds, test_psnr})."""
 
 
 def _capture_size(capture_dir: Path) -> dict:
@@ -195,9 +209,10 @@ def _closure(registry, stage: str) -> list[str]:
 
 
 def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: dict, registry,
-                main: Callable, log: Callable[[str], None]) -> list[Point]:
+                main: Callable, log: Callable[[str], None], reports: dict | None = None) -> list[Point]:
     """Run one setting through the CLI runner; its points (one, or several for render and the
-    photometric-stereo estimators)."""
+    photometric-stereo estimators). `reports`, if given, gets the run report's stage entries
+    (status, dir) under (size, stage) from the stage's first setting, for its peers."""
     overrides = [o.format(half_size=max(info["width"], info["height"]) // 2) for o in setting.overrides]
     only = _closure(registry, setting.stage)
     argv = ["run", str(capture), "--work", str(work), "--preset", setting.preset, "--only", ",".join(only),
@@ -212,9 +227,12 @@ def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: di
     base = {"size": size, "stage": setting.stage, "setting": setting.name, "overrides": overrides,
             "preset": setting.preset}
     try:
-        report = json.loads(buf.getvalue())["stages"][setting.stage]
+        stage_reports = json.loads(buf.getvalue())["stages"]
+        report = stage_reports[setting.stage]
     except (ValueError, KeyError):
-        report = {}
+        stage_reports, report = {}, {}
+    if reports is not None and not setting.peer and report.get("status") in ("ran", "cached"):
+        reports.setdefault((size, setting.stage), stage_reports)
     if code != 0 or report.get("status") not in ("ran", "cached"):
         last = err.getvalue().strip().splitlines()
         msg = report.get("error") or (last[-1] if last else f"exit {code}")
@@ -223,13 +241,17 @@ def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: di
     record = json.loads((Path(report["dir"]) / "_record.json").read_text())
     metrics = record.get("metrics", {})
     em = ERRORS.get(setting.stage)
-    point = Point(**base, status=report["status"], seconds=record.get("seconds"),
+    point = Point(**base, status=report["status"], seconds=record.get("seconds"), kind="peer" if setting.peer else "stage",
                   cpu_seconds=record.get("cpu_seconds"), peak_rss_mb=record.get("peak_rss_mb"),
                   metric=em.metric if em else "", value=metrics.get(em.metric) if em else None,
                   key=report.get("key"), metrics=metrics)
     if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
         a, b = em.complete
         point.incomplete = f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    train_log = record.get("artifacts", {}).get("train_log")
+    if train_log and (Path(report["dir"]) / train_log).is_file():
+        curve = json.loads((Path(report["dir"]) / train_log).read_text()).get("curve")
+        point.curve = curve or None
     log(f"  {size} {setting.stage} {setting.name}: {report['status']} {point.seconds:.1f} s, "
         f"{point.metric} = {point.value if point.value is None else f'{point.value:.4g}'} ({wall:.1f} s here)")
     points = [point]
@@ -251,13 +273,84 @@ def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: di
     return points
 
 
+def run_peer(capture: Path, out: Path, size: str, stage: str, peer, stage_reports: dict,
+             log: Callable[[str], None]) -> Point:
+    """Run one of a stage's peers in its own process (pipeline.peer_runner) on the outputs of the
+    stage's first setting; its point, scored with the stage's error metric."""
+    import hashlib
+
+    tag = hashlib.sha1(f"{size}/{stage}/{peer.name}".encode()).hexdigest()[:10]
+    scratch = out / "peers" / tag
+    if scratch.exists():
+        import shutil
+
+        shutil.rmtree(scratch)
+    scratch.mkdir(parents=True)
+    request = {"function": peer.function, "capture": str(capture), "stage": stage, "scratch": str(scratch / "work"),
+               "log": str(scratch / "peer.log"),
+               "stages": {k: {"status": v.get("status"), "reason": v.get("reason", ""), "dir": v.get("dir")}
+                          for k, v in stage_reports.items()}}
+    (scratch / "request.json").write_text(json.dumps(request, indent=1))
+    base = {"size": size, "stage": stage, "setting": peer.name, "overrides": [], "preset": "", "kind": "peer"}
+    done = subprocess.run([sys.executable, "-m", "pipeline.peer_runner", str(scratch / "request.json")],
+                          capture_output=True, text=True, check=False)
+    em = ERRORS.get(stage)
+    try:
+        metrics = json.loads(done.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        tail = (scratch / "peer.log").read_text(errors="replace").strip().splitlines() if (scratch / "peer.log").exists() else []
+        msg = (tail or [f"exit {done.returncode}"])[-1]
+        log(f"  {size} {stage} peer {peer.name}: FAILED ({msg}; log {scratch / 'peer.log'})")
+        return Point(**base, status="failed", error=msg)
+    seconds = metrics.pop("seconds", None)
+    point = Point(**base, status="ran", seconds=seconds, peak_rss_mb=metrics.pop("peak_rss_mb", None),
+                  metric=em.metric if em else "", value=metrics.get(em.metric) if em else None, metrics=metrics)
+    if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
+        a, b = em.complete
+        point.incomplete = f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    log(f"  {size} {stage} peer {peer.name}: {point.seconds if point.seconds is None else f'{point.seconds:.1f}'} s, "
+        f"{point.metric} = {point.value if point.value is None else f'{point.value:.4g}'}")
+    return point
+
+
+def peer_comparison(points: list[Point]) -> list[dict]:
+    """Each peer against the stage's first setting (our default) on the same capture: both times
+    and errors, `speedup` = peer seconds / our seconds (above 1: ours is faster) and `ours_better`
+    (our error lower, or our score higher; None when either is missing)."""
+    rows = []
+    for p in points:
+        if p.status == "failed":
+            continue
+        if p.kind == "substep" and p.stage in SUBSTEP_PEERS and p.setting.endswith(": " + SUBSTEP_PEERS[p.stage][0]):
+            ours_name = p.setting[: -len(SUBSTEP_PEERS[p.stage][0])] + SUBSTEP_PEERS[p.stage][1]
+            ours = next((q for q in points if q.size == p.size and q.stage == p.stage and q.setting == ours_name), None)
+        elif p.kind == "peer":
+            ours = next((q for q in points if q.size == p.size and q.stage == p.stage and q.kind == "stage"
+                         and q.status != "failed"), None)
+        else:
+            continue
+        if ours is None:
+            continue
+        em = ERRORS.get(p.stage, ErrorMetric(""))
+        speedup = p.seconds / ours.seconds if _finite(p.seconds) and _finite(ours.seconds) and ours.seconds > 0 else None
+        better = None
+        if _finite(ours.value) and _finite(p.value):
+            better = ours.value > p.value if em.higher_is_better else ours.value < p.value
+        rows.append({"size": p.size, "stage": p.stage, "peer": p.setting, "ours": ours.setting, "ours_better": better,
+                     "ours_seconds": ours.seconds, "peer_seconds": p.seconds, "speedup": speedup,
+                     "metric": em.metric, "higher_is_better": em.higher_is_better,
+                     "ours_value": ours.value, "peer_value": p.value,
+                     "ours_incomplete": ours.incomplete, "peer_incomplete": p.incomplete})
+    return rows
+
+
 def analyse(points: list[Point], sizes: dict[str, dict]) -> dict:
     """Pareto fronts per (stage, kind) on the sweep size, and the scaling fit per stage."""
     fronts = {}
     groups: dict[tuple, list[int]] = {}
     for i, p in enumerate(points):
         if p.status != "failed" and not p.incomplete and not (p.stage == "render" and p.kind == "stage"):
-            groups.setdefault((p.size, p.stage, p.kind), []).append(i)
+            groups.setdefault((p.size, p.stage, "stage" if p.kind == "peer" else p.kind), []).append(i)
     for (size, stage, kind), idx in groups.items():
         em = ERRORS.get(stage, ErrorMetric(""))
         hib = em.higher_is_better if kind != "substep" else False
@@ -276,7 +369,7 @@ def analyse(points: list[Point], sizes: dict[str, dict]) -> dict:
                 rows.append({"size": size, "N": info["N"], "seconds": first.seconds, "setting": first.setting})
         fit = fit_power_law([r["N"] for r in rows], [r["seconds"] for r in rows])
         scaling[stage] = {"points": rows, "alpha": fit[0] if fit else None, "c": fit[1] if fit else None}
-    return {"fronts": fronts, "scaling": scaling,
+    return {"fronts": fronts, "scaling": scaling, "peers": peer_comparison(points),
             "scaling_note": "t = c · N^alpha, N = cameras × lights × pixels per image, least squares on log t over "
                             "the sizes run with each stage's first setting; the sizes change all three together"}
 
@@ -297,16 +390,18 @@ def plot(result: dict, out: Path) -> list[Path]:
         rows = math.ceil(len(stages) / cols)
         fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
         for ax, stage in zip(axes.ravel(), stages):
-            for kind, marker in (("stage", "o"), ("substep", "s"), ("render", "^")):
+            for kind, marker in (("stage", "o"), ("peer", "D"), ("substep", "s"), ("render", "^")):
                 sel = [p for p in points if p.size == sweep and p.stage == stage and p.kind == kind
                        and p.status != "failed" and _finite(p.seconds) and _finite(p.value)]
                 if not sel or (stage == "render" and kind == "stage"):
                     continue
-                front = set(result["analysis"]["fronts"].get(f"{sweep}/{stage}/{kind}", {}).get("front", []))
+                group = "stage" if kind == "peer" else kind
+                front = set(result["analysis"]["fronts"].get(f"{sweep}/{stage}/{group}", {}).get("front", []))
                 xs, ys = [p.seconds for p in sel], [p.value for p in sel]
-                label = {"stage": "settings", "substep": "estimators (own seconds)", "render": "frame time p50"}[kind]
-                ax.scatter(xs, ys, marker=marker, facecolors="none", edgecolors="tab:blue" if kind != "substep"
-                           else "tab:green", label=label)
+                label = {"stage": "our settings", "peer": "peers (plain library baselines)",
+                         "substep": "estimators (own seconds)", "render": "frame time p50"}[kind]
+                colour = {"substep": "tab:green", "peer": "tab:orange"}.get(kind, "tab:blue")
+                ax.scatter(xs, ys, marker=marker, facecolors="none", edgecolors=colour, label=label)
                 fp = sorted([p for p in sel if p.setting in front], key=lambda p: p.seconds)
                 if fp:
                     ax.plot([p.seconds for p in fp], [p.value for p in fp], "-", color="crimson", lw=1)
@@ -327,6 +422,21 @@ def plot(result: dict, out: Path) -> list[Path]:
             ax.axis("off")
         fig.tight_layout()
         files.append(out / "bench_pareto.png")
+        fig.savefig(files[-1], dpi=90)
+        plt.close(fig)
+    curves = [p for p in points if p.curve]
+    if curves:
+        fig, ax = plt.subplots(figsize=(6.5, 4.0))
+        for p in curves:
+            ax.plot([c["seconds"] for c in p.curve], [c["test_psnr"] for c in p.curve], "o-", ms=3,
+                    label=f"{p.size} {p.setting} (final {p.value:.2f} dB)" if _finite(p.value) else f"{p.size} {p.setting}")
+        ax.set_xlabel("training seconds (probes not counted)")
+        ax.set_ylabel("test PSNR (dB, sRGB, one ray per pixel)")
+        ax.set_title("Radiance field: time to quality", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        files.append(out / "bench_nerf_curve.png")
         fig.savefig(files[-1], dpi=90)
         plt.close(fig)
     scaling = result["analysis"]["scaling"]
@@ -359,8 +469,9 @@ def plot(result: dict, out: Path) -> list[Path]:
 
 
 def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path], stages: list[str] | None,
-              seed: int, registry, main: Callable, log: Callable[[str], None]) -> dict:
-    """Generate (or reuse) a capture per size, run the settings, write bench.json and the plots."""
+              seed: int, registry, main: Callable, log: Callable[[str], None], peers: bool = True) -> dict:
+    """Generate (or reuse) a capture per size, run the settings and each stage's peers, write
+    bench.json and the plots."""
     out.mkdir(parents=True, exist_ok=True)
     settings = [s for s in (QUICK_SETTINGS if quick else SETTINGS) if s.stage in registry.stages]
     if stages:
@@ -390,8 +501,16 @@ def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path
         todo = settings if k == 0 else list({s.stage: s for s in reversed(settings)}.values())[::-1]
         log(f"{size}: {len(todo)} settings ({infos[size]['cameras']} cameras, {infos[size]['lights']} lights, "
             f"{infos[size]['width']}×{infos[size]['height']})")
+        reports: dict = {}
         for setting in todo:
-            points += run_setting(capture, work, setting, size, infos[size], registry, main, log)
+            points += run_setting(capture, work, setting, size, infos[size], registry, main, log, reports)
+        if peers:
+            for stage in dict.fromkeys(s.stage for s in todo):
+                for peer in registry.stages[stage].peers:
+                    if (size, stage) not in reports:
+                        log(f"  {size} {stage} peer {peer.name}: not run (the stage's own run failed)")
+                        continue
+                    points.append(run_peer(capture, out, size, stage, peer, reports[(size, stage)], log))
     result = {"format": BENCH_FORMAT, "quick": quick, "sizes": sizes, "sweep_size": sizes[0], "seed": seed,
               "base_preset": BASE_PRESET, "captures": infos, "seconds": round(time.perf_counter() - started, 2),
               "errors": {k: asdict(v) for k, v in ERRORS.items()},
@@ -409,15 +528,31 @@ def summary_table(result: dict) -> str:
     lines = ["| size | stage | setting | wall s | CPU s | peak MB | error metric | value | Pareto |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for p in result["points"]:
-        front = fronts.get(f"{p['size']}/{p['stage']}/{p['kind']}", {}).get("front", [])
+        group = "stage" if p["kind"] == "peer" else p["kind"]
+        front = fronts.get(f"{p['size']}/{p['stage']}/{group}", {}).get("front", [])
 
         def f(v, spec):
             return format(v, spec) if _finite(v) else "–"
 
-        lines.append(f"| {p['size']} | {p['stage']} | {p['setting']} | {f(p['seconds'], '.2f')} | "
+        name = f"{p['setting']} (peer)" if p["kind"] == "peer" else p["setting"]
+        lines.append(f"| {p['size']} | {p['stage']} | {name} | {f(p['seconds'], '.2f')} | "
                      f"{f(p['cpu_seconds'], '.1f')} | {f(p['peak_rss_mb'], '.0f')} | {p['metric']} | "
                      f"{f(p['value'], '.4g') if p['status'] != 'failed' else 'failed'} | "
                      f"{'yes' if p['setting'] in front else ('incomplete' if p.get('incomplete') else '')} |")
+    rows = result["analysis"].get("peers", [])
+    if rows:
+        lines += ["", "| size | stage | ours | s | peer | s | peer s / ours s | metric | ours | peer | ours better |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for r in rows:
+            def g(v, spec):
+                return format(v, spec) if _finite(v) else "–"
+
+            better = {True: "yes", False: "no", None: "–"}[r["ours_better"]]
+            if r["ours_incomplete"] or r["peer_incomplete"]:
+                better += " (incomplete: " + "; ".join(x for x in (r["ours_incomplete"], r["peer_incomplete"]) if x) + ")"
+            lines.append(f"| {r['size']} | {r['stage']} | {r['ours']} | {g(r['ours_seconds'], '.2f')} | {r['peer']} | "
+                         f"{g(r['peer_seconds'], '.2f')} | {g(r['speedup'], '.2f')} | {r['metric']} | "
+                         f"{g(r['ours_value'], '.4g')} | {g(r['peer_value'], '.4g')} | {better} |")
     return "\n".join(lines)
 
 
@@ -430,31 +565,38 @@ def add_command(cli) -> None:
     @click.option("--out", "out", type=click.Path(path_type=Path), default=Path("bench-out"), show_default=True,
                   help="Output folder: bench.json, plots, generated captures and work dirs.")
     @click.option("--sizes", default=None, help="Comma-separated capture sizes (tiny,small,full); default tiny.")
-    @click.option("--capture", "capture_opts", multiple=True, metavar="SIZE=DIR",
-                  help="Use this existing capture for SIZE instead of generating one (repeatable).")
+    @click.option("--capture", "capture_opts", multiple=True, metavar="NAME=DIR",
+                  help="Use this existing capture for size NAME instead of generating one, or bench a capture "
+                       "of your own under any NAME (repeatable; the default sizes are then these names).")
     @click.option("--stages", "stages", default=None, metavar="STAGE,...", help="Only these stages' settings.")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of generated captures.")
+    @click.option("--no-peers", "no_peers", is_flag=True,
+                  help="Do not run the peers (the plain library baselines beside each stage).")
     @click.pass_obj
-    def bench(state, quick, out, sizes, capture_opts, stages, seed) -> None:
-        """Time against error for named settings of every stage, and scaling with capture size."""
+    def bench(state, quick, out, sizes, capture_opts, stages, seed, no_peers) -> None:
+        """Time against error for named settings of every stage, beside the plain library baselines
+        a user would otherwise run (peers), and scaling with capture size."""
         from .cli import main
 
-        size_list = [s.strip() for s in (sizes or "tiny").split(",") if s.strip()]
-        for s in size_list:
-            if s not in ("tiny", "small", "full"):
-                raise UsageError(f"--sizes: unknown size {s!r}; sizes: tiny, small, full")
         captures = {}
         for item in capture_opts:
             size, sep, path = item.partition("=")
-            if not sep or size not in ("tiny", "small", "full"):
-                raise UsageError(f"--capture {item!r}: expected SIZE=DIR with SIZE tiny, small or full")
+            if not sep or not size:
+                raise UsageError(f"--capture {item!r}: expected NAME=DIR (NAME tiny, small, full, or any label "
+                                 "for a capture of your own)")
             if not (Path(path) / "capture.yaml").is_file():
                 raise UsageError(f"--capture {item!r}: {path}/capture.yaml not found")
             captures[size] = Path(path)
+        default = ",".join(captures) if captures and not sizes else "tiny"
+        size_list = [s.strip() for s in (sizes or default).split(",") if s.strip()]
+        for s in size_list:
+            if s not in ("tiny", "small", "full") and s not in captures:
+                raise UsageError(f"--sizes: unknown size {s!r}; sizes: tiny, small, full, or a NAME given "
+                                 "with --capture NAME=DIR")
         registry = state.get_registry()
         stage_list = [s.strip() for s in stages.split(",") if s.strip()] if stages else None
         result = run_bench(out, size_list, quick, captures, stage_list, seed, registry, main,
-                           lambda m: click.echo(m, err=True))
+                           lambda m: click.echo(m, err=True), peers=not no_peers)
         click.echo(summary_table(result))
         for stage, s in result["analysis"]["scaling"].items():
             if s["alpha"] is not None:

@@ -34,6 +34,30 @@ class StageResult:
     metrics: dict[str, float | int | None] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Peer:
+    """A plain library baseline a user would otherwise run instead of a stage; `pipeline bench`
+    runs it beside the stage's settings, on the same capture and upstream outputs."""
+
+    name: str
+    """Short name in the bench table, e.g. "COLMAP defaults"."""
+    function: str
+    """"module:function", imported only when the bench runs it: `function(PeerInputs)` returns
+    the stage's metrics it can score (same names) and `seconds`, the library work's wall time."""
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class PeerInputs:
+    """What a peer gets: the capture, the stage's own output (from the bench's default run) and
+    its upstream outputs, and an empty scratch folder."""
+
+    capture: Capture
+    own: "UpstreamView"
+    upstream: Mapping[str, "UpstreamView"]
+    scratch: Path
+
+
 class Stage(ABC):
     """Base of every stage. Subclasses set the class attributes and implement `run`."""
 
@@ -47,6 +71,8 @@ class Stage(ABC):
     config_class: ClassVar[type] = NoConfig
     resources: ClassVar[dict[str, float]] = {"cpu": 1}
     """What one run needs (`cpu`, `gpu`), for executors that schedule by resource."""
+    peers: ClassVar[tuple[Peer, ...]] = ()
+    """The plain baselines `pipeline bench` runs beside this stage (none: nothing to compare with)."""
 
     def skip_reason(self, capture: Capture, config: Any) -> str | None:
         """Why this stage does not apply to `capture`, or None when it does."""

@@ -46,7 +46,8 @@ from pydantic import Field
 
 from pipeline.config import option
 from pipeline.errors import StageInputError
-from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+from pipeline.stage import Peer, Stage, StageContext, StageInputs, StageResult
+from stages.ground_truth import intrinsics_errors
 from stages.imaging import ImageDecodeError, decode_image, luminance, to_display_u8
 
 if TYPE_CHECKING:
@@ -161,6 +162,8 @@ class Calibrate(Stage):
     version = "4"
     upstream = ()
     config_class = CalibrateConfig
+    peers = (Peer("OpenCV calibrateCamera", "stages.peers:calibrate_opencv",
+                  "cv2.calibrateCamera, default model, every photo with 6+ detected corners"),)
 
     def skip_reason(self, capture, config):
         m = capture.manifest
@@ -350,7 +353,7 @@ class Calibrate(Stage):
             g = gt.get(cid) if isinstance(gt, dict) else None
             if not isinstance(g, dict) or not all(k in g for k in ("fx", "fy", "cx", "cy")):
                 continue
-            errors = ground_truth_errors(c, g)
+            errors = intrinsics_errors(c, g)
             c["ground_truth_errors"] = errors
             focal.append(errors["focal_rel_err"])
             centre.append(errors["principal_point_err_px"])
@@ -860,28 +863,6 @@ def _view_json(v: View) -> dict:
         R, _ = cv2.Rodrigues(v.rvec)
         out["board_to_camera"] = {"R": R.tolist(), "t": v.tvec.tolist()}
     return out
-
-
-def ground_truth_errors(cam: dict, gt: dict) -> dict:
-    """Errors of a calibrated camera against ground truth: focal (relative), principal point and the
-    lens model (largest displacement difference over the image, pixels)."""
-    import cv2
-    focal = max(abs(cam["fx"] - gt["fx"]) / gt["fx"], abs(cam["fy"] - gt["fy"]) / gt["fy"])
-    centre = math.hypot(cam["cx"] - gt["cx"], cam["cy"] - gt["cy"])
-    dist_err = None
-    gd = list(gt.get("distortion") or [])
-    if len(gd) in (0, 4, 5, 8):
-        w, h = cam["width"], cam["height"]
-        xs, ys = np.meshgrid(np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13))
-        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
-        K_gt = np.array([[gt["fx"], 0, gt["cx"]], [0, gt["fy"], gt["cy"]], [0, 0, 1]], np.float64)
-        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
-        rays = cv2.undistortPoints(pixels.reshape(-1, 1, 2), K_gt, np.array(gd, np.float64) if gd else None,
-                                   criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12))
-        rays = np.c_[rays.reshape(-1, 2), np.ones(len(pixels))]
-        proj, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.array(cam["distortion"], np.float64))
-        dist_err = _finite(float(np.max(np.linalg.norm(proj.reshape(-1, 2) - pixels, axis=1))))
-    return {"focal_rel_err": _finite(focal), "principal_point_err_px": _finite(centre), "distortion_err_px": dist_err}
 
 
 def _ground_truth_file(capture) -> str | None:

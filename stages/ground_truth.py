@@ -1,7 +1,9 @@
-"""Which ground-truth files of a synthetic capture a stage reads (they enter its cache key)."""
+"""Ground truth: which reference files a stage reads (they enter its cache key), and the error
+measures of poses and intrinsics against it."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -37,6 +39,63 @@ def align_to_ground_truth(cameras: dict, gt_cameras: dict, ids: Iterable[str] | 
         return None, common
     return umeyama(np.array([cameras[k]["center"] for k in common]),
                    np.array([gt_cameras[k]["center"] for k in common])), common
+
+
+def pose_errors(cameras: dict, gt_cameras: dict, diagonal: float | None = None,
+                stage_frame: bool = False) -> tuple[dict, list[str]]:
+    """Pose accuracy against the ground truth (the `sfm.*_err_*` metrics of DESIGN.md): each
+    registered camera's rotation error (degrees) and centre error (fraction of `diagonal`, default
+    the reference rig's extent) after the similarity onto the true centres; with `stage_frame`,
+    also the errors without alignment and the scale error. ({} when fewer than 3 cameras are
+    shared, the ids used)."""
+    from .geometry import rotation_angle_deg
+
+    sim3, ids = align_to_ground_truth(cameras, gt_cameras)
+    if sim3 is None:
+        return {}, ids
+    s, Ra, ta = sim3
+    est_c = np.array([cameras[k]["center"] for k in ids])
+    gt_c = np.array([gt_cameras[k]["center"] for k in ids])
+    rot_err = [rotation_angle_deg(np.array(cameras[k]["R"]) @ Ra.T @ np.array(gt_cameras[k]["R"]).T) for k in ids]
+    aligned = (s * (Ra @ est_c.T)).T + ta
+    norm = diagonal or float(np.linalg.norm(gt_c.max(axis=0) - gt_c.min(axis=0)))
+    centre_err = np.linalg.norm(aligned - gt_c, axis=1) / norm
+    out = {"sfm.rot_err_deg_median": float(np.median(rot_err)), "sfm.rot_err_deg_max": float(np.max(rot_err)),
+           "sfm.center_err_rel_median": float(np.median(centre_err)),
+           "sfm.center_err_rel_max": float(np.max(centre_err))}
+    if stage_frame:  # the synthetic world frame is the stage frame: no alignment
+        raw = np.linalg.norm(est_c - gt_c, axis=1) / norm
+        raw_rot = [rotation_angle_deg(np.array(cameras[k]["R"]) @ np.array(gt_cameras[k]["R"]).T) for k in ids]
+        out.update({"sfm.stage_center_err_rel_median": float(np.median(raw)),
+                    "sfm.stage_rot_err_deg_median": float(np.median(raw_rot)),
+                    "sfm.stage_scale_err": float(abs(1.0 / s - 1.0))})
+    return out, ids
+
+
+def intrinsics_errors(cam: dict, gt: dict) -> dict:
+    """Errors of a calibrated camera against ground truth: focal (relative), principal point and the
+    lens model (largest displacement difference over the image, pixels)."""
+    import cv2
+    focal = max(abs(cam["fx"] - gt["fx"]) / gt["fx"], abs(cam["fy"] - gt["fy"]) / gt["fy"])
+    centre = math.hypot(cam["cx"] - gt["cx"], cam["cy"] - gt["cy"])
+    dist_err = None
+    gd = list(gt.get("distortion") or [])
+    if len(gd) in (0, 4, 5, 8):
+        w, h = cam["width"], cam["height"]
+        xs, ys = np.meshgrid(np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13))
+        pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
+        K_gt = np.array([[gt["fx"], 0, gt["cx"]], [0, gt["fy"], gt["cy"]], [0, 0, 1]], np.float64)
+        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
+        rays = cv2.undistortPoints(pixels.reshape(-1, 1, 2), K_gt, np.array(gd, np.float64) if gd else None,
+                                   criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12))
+        rays = np.c_[rays.reshape(-1, 2), np.ones(len(pixels))]
+        proj, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.array(cam["distortion"], np.float64))
+        dist_err = _finite_or_none(float(np.max(np.linalg.norm(proj.reshape(-1, 2) - pixels, axis=1))))
+    return {"focal_rel_err": _finite_or_none(focal), "principal_point_err_px": _finite_or_none(centre), "distortion_err_px": dist_err}
+
+
+def _finite_or_none(x) -> float | None:
+    return float(x) if x is not None and math.isfinite(float(x)) else None
 
 
 # ---------------------------------------------------------------------------------------------

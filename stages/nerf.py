@@ -128,6 +128,12 @@ class NerfConfig:
     """Spherical-harmonics degree of the view-direction basis (0-3)."""
     use_lighting: bool = option(True)
     """Use the light labels (off: one colour per ray whatever the pattern; the ablation)."""
+    curve_points: int = option(0)
+    """Probes of the test PSNR during training, evenly spaced (0: none): the time-to-quality curve
+    in `train_log.json` (`curve`: step, training seconds, test_psnr at one ray per pixel)."""
+    appearance_codes: bool = option(False)
+    """With `use_lighting` off: learn one appearance code per training pattern, as nerfstudio does
+    per image (the peer baseline in `pipeline bench`); test patterns render with the mean code."""
     use_material: bool = option(True)
     """Use the per-material latent codes (off: m = 0, one global γ; the ablation)."""
     swatch_init: bool = option(True)
@@ -339,6 +345,9 @@ class Nerf(Stage):
         test_cams = [c for c in split.test_cameras if c in registered]
         shot_patterns = {s.pattern for s in capture.manifest.shots if capture.is_training_shot(s)}
         train_patterns = [p for p in capture.patterns if p in shot_patterns]
+        if cfg.appearance_codes and cfg.use_lighting:
+            raise StageInputError("nerf.appearance_codes replaces the lighting model: set nerf.use_lighting=false "
+                                  "with it, or turn it off")
         if not train_cams or not train_patterns:
             raise StageInputError("no training shots: every camera or every pattern is held out for testing")
         train_lights = LightTable.from_capture(capture, pattern_lights(capture, train_patterns))
@@ -373,7 +382,8 @@ class Nerf(Stage):
                          density_bias=float(np.log(4.0 / (2.0 * half_width))),
                          max_displacement=float(cfg.max_displacement_rel * caster.diagonal),
                          displacement_resolution=cfg.displacement_resolution,
-                         use_lighting=cfg.use_lighting, use_material=cfg.use_material, material_names=material_ids)
+                         use_lighting=cfg.use_lighting, use_material=cfg.use_material, material_names=material_ids,
+                         appearance_codes=len(train_patterns) if cfg.appearance_codes else 0)
         model = GarmentField(spec, init)
         s = settings_from_config(cfg, device)
         dyn = self._dynamic_lights(capture)
@@ -385,7 +395,13 @@ class Nerf(Stage):
             ctx.skip_substep("normal agreement", "normals stage output not available" if cfg.w_normals > 0 else "w_normals is 0")
         resume = ctx.resume_dir  # the runner removes it once the output is published
         meta = {"config": config_to_dict(cfg, output_only=True), "rays": data.n_rays}
-        result = train(model, data, s, half_width, resume=resume, progress=ctx.progress, meta=meta)
+        probe = None
+        if cfg.curve_points > 0:
+            probe = self._probe(ctx, s, caster, cams_doc, index, test_cams, half_width, shadow_offset, margin)
+            if probe is None:
+                ctx.skip_substep("time-to-quality curve", "no test-camera shot under a static test pattern")
+        result = train(model, data, s, half_width, resume=resume, progress=ctx.progress, meta=meta, probe=probe,
+                       probe_every=max(1, cfg.steps // cfg.curve_points) if probe is not None else 0)
         if result["resumed_from"]:
             ctx.say(f"resumed training from step {result['resumed_from']}")
         train_s = result["seconds"]
@@ -407,7 +423,7 @@ class Nerf(Stage):
                 ctx.say(f"material assignment: code {top!r} takes {usage[top]:.1%} of the garment, so swapping "
                         "one region's code re-dresses the whole garment or nothing")
         (ctx.out_dir / "train_log.json").write_text(json.dumps({"seconds": train_s, "prepare_seconds": prep_s,
-                                                                "material_usage": usage,
+                                                                "material_usage": usage, "curve": result["curve"],
                                                                 "history": result["history"]}, indent=1))
         metrics = {"nerf.train_seconds": train_s, "nerf.prepare_seconds": prep_s, "nerf.train_rays": data.n_rays,
                    "nerf.steps": cfg.steps, "nerf.samples_per_ray": cfg.samples if cfg.mesh_guided else cfg.uniform_samples}
@@ -453,6 +469,48 @@ class Nerf(Stage):
                 np.ones(n.shape[:2], np.float32)
             out[cam] = (n, c)
         return out or None
+
+    def _probe(self, ctx, s, caster, cams_doc, index, test_cams, half_width, shadow_offset, margin,
+               max_cameras: int = 2):
+        """A function model → {"test_psnr"}: the display-space PSNR over the garment of up to
+        `max_cameras` test cameras under the static test patterns, one ray per pixel (the final
+        evaluation supersamples, so its figure is a little higher); None without such shots."""
+        import cv2
+        from .radiance.data import LightTable, pattern_lights, pattern_matrix
+        from .radiance.metrics import mse, to_display
+        from .radiance.train import render_view
+        capture = ctx.capture
+        test_patterns = set(capture.manifest.split.test_patterns)
+        views = []
+        for cam_id in test_cams:
+            entry = index["cameras"][cam_id]
+            shots = [sh for sh in entry["shots"] if sh["pattern"] in test_patterns and sh.get("time") is None]
+            if not shots:
+                continue
+            array = np.load(ingest_dir(ctx) / entry["array"], mmap_mode="r")
+            mask = self._gt_image(ctx, capture.manifest.ground_truth, cam_id, "mask.png")
+            mask = (mask > 127) if mask is not None else \
+                cv2.imread(str(ingest_dir(ctx) / entry["mask"]), cv2.IMREAD_GRAYSCALE) > 127
+            pats = [sh["pattern"] for sh in shots]
+            light_ids = pattern_lights(capture, pats)
+            gts = [to_display(np.asarray(array[sh["index"]]).astype(np.float32) / 65535.0) for sh in shots]
+            views.append((cams_doc["cameras"][cam_id], LightTable.from_capture(capture, light_ids),
+                          pattern_matrix(capture, pats, light_ids), gts, mask))
+            if len(views) == max_cameras:
+                break
+        if not views:
+            return None
+
+        def probe(model) -> dict:
+            err, n = 0.0, 0
+            for cam, lights, W, gts, mask in views:
+                preds = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin)
+                for pred, gt in zip(preds, gts):
+                    e = mse(to_display(pred), gt, mask)
+                    err, n = err + e[0], n + e[1]
+            return {"test_psnr": float(-10 * np.log10(max(err / max(n, 1), 1e-12)))}
+
+        return probe
 
     def _evaluate(self, ctx, model, s, caster, cams_doc, index, test_cams, train_cams, half_width, shadow_offset,
                   margin) -> dict:

@@ -32,32 +32,44 @@ from pydantic import Field
 
 from pipeline.config import option
 from pipeline.errors import StageInputError
-from pipeline.stage import Stage, StageContext, StageInputs, StageResult
+from pipeline.stage import Peer, Stage, StageContext, StageInputs, StageResult
 
 from . import poses
-from .geometry import closest_point_to_lines, rotation_angle_deg, umeyama
-from .ground_truth import align_to_ground_truth, ground_truth_files
+from .geometry import closest_point_to_lines, umeyama
+from .ground_truth import ground_truth_files, pose_errors
 from .imaging import luminance, to_display_u8
 
 
 @dataclass(frozen=True)
 class SfmConfig:
-    max_image_size: int = option(1600)
+    max_image_size: int = option(2400)
     """Longest image side for feature extraction; larger shots are downscaled (intrinsics scaled)."""
     max_features: int = option(8192)
     """SIFT features per image."""
+    first_octave: Literal["auto", -1, 0] = option("auto")
+    """SIFT's first octave: -1 doubles the image first (finer features, 4× the work), 0 starts at
+    the image itself; auto is -1 for images up to `upsample_max_size`, else 0."""
+    upsample_max_size: int = option(1600)
+    """Longest side up to which `first_octave: auto` doubles the image."""
     feature_image: Literal["best_lit", "median"] = option("best_lit")
     """Image each camera gives to SIFT: its best-lit shot, or the per-pixel median over its shots
     (suppresses view-dependent highlights and glints, which do not match across views)."""
-    matching: Literal["auto", "exhaustive", "sequential"] = option("auto")
-    """Pair selection; auto is exhaustive up to `exhaustive_max_images` cameras (a ring of views
-    defeats sequential matching), sequential with loop closure beyond."""
+    matching: Literal["auto", "exhaustive", "retrieval", "sequential"] = option("auto")
+    """Pair selection; auto is exhaustive up to `exhaustive_max_images` cameras, retrieval beyond:
+    each image matched with its `retrieval_neighbours` most similar (a bag of visual words learned
+    from the capture's own features), so matching grows as n·k, not n². `sequential` matches each
+    image with the next 10 by name (a video)."""
     guided_matching: Literal["never", "fallback", "always"] = option("fallback")
     """Re-match each verified pair under its two-view geometry: more matches on small, plain
     views, slightly less accurate poses on rich ones. `fallback` does it only when the first
     model leaves cameras out (tiny: 12 of 12 registered instead of 7; small: not needed)."""
-    exhaustive_max_images: int = option(120)
+    exhaustive_max_images: int = option(20)
     """Largest rig matched exhaustively under `matching: auto`."""
+    retrieval_neighbours: Annotated[int, Field(ge=1)] = option(15)
+    """Images each image is matched with under retrieval (pairs are kept when either side picks
+    the other); more finds more overlap at a linear cost. On Strecha's castle-P30 (30 real 6 MP
+    photos): 15 matched 314 of the 435 pairs, 0.058° median rotation error (exhaustive 0.068°, 10
+    neighbours 0.126°)."""
     mapper: Literal["incremental", "global"] = option("incremental")
     """COLMAP's incremental mapper or the global (GLOMAP) one."""
     refine_intrinsics: bool = option(False)
@@ -83,6 +95,9 @@ class SfmConfig:
     ratio of 27; 16 gave 0.030° median rotation error, 1 gave 0.063°, 64 gave 0.024°)."""
     seed: int = option(0)
     """Random seed of COLMAP's RANSAC and mapper (results are deterministic for a seed)."""
+    num_threads: int = option(-1, affects_output=False)
+    """Threads for feature extraction and matching (-1: all cores). The result does not depend on
+    it: each image's features and each pair's verification (seeded by `seed`) are computed alone."""
     refine_given_poses: bool = option(False)
     """Let bundle adjustment move the poses the manifest gives for some cameras (off: they are held
     fixed and SfM registers the other cameras around them)."""
@@ -123,10 +138,12 @@ PRINCIPAL_POINT = "with the principal point"
 
 class Sfm(Stage):
     name = "sfm"
-    version = "5"
+    version = "6"
     upstream = ("ingest", "calibrate")
     optional_upstream = ("calibrate",)
     config_class = SfmConfig
+    peers = (Peer("COLMAP defaults", "stages.peers:sfm_colmap_defaults",
+                  "pycolmap's defaults on each camera's best-lit photo at full resolution"),)
 
     def inputs(self, capture, config) -> StageInputs:
         m = capture.manifest
@@ -156,14 +173,22 @@ class Sfm(Stage):
             d.mkdir(parents=True, exist_ok=True)
         database = work / "database.db"
         scales: dict[str, float] = {}
-        names = []
-        for cam_id, entry in index["cameras"].items():
-            gray, mask, scale = self._feature_image(ingest, entry, cfg)
-            scales[cam_id] = scale
-            name = f"{cam_id}.png"
-            names.append(name)
-            cv2.imwrite(str(images_dir / name), gray)
-            cv2.imwrite(str(masks_dir / f"{name}.png"), cv2.dilate(mask, np.ones((9, 9), np.uint8)))
+        first_octave: dict[str, int] = {}
+        names = [f"{cam_id}.png" for cam_id in index["cameras"]]
+
+        def write_feature_image(cam_id: str) -> tuple[float, int]:
+            gray, mask, scale = self._feature_image(ingest, index["cameras"][cam_id], cfg)
+            cv2.imwrite(str(images_dir / f"{cam_id}.png"), gray)
+            cv2.imwrite(str(masks_dir / f"{cam_id}.png.png"), cv2.dilate(mask, np.ones((9, 9), np.uint8)))
+            octave = cfg.first_octave if cfg.first_octave != "auto" else \
+                (-1 if max(gray.shape) <= cfg.upsample_max_size else 0)
+            return scale, octave
+
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=ctx.threads) as pool:  # OpenCV and NumPy release the GIL
+            for cam_id, (scale, octave) in zip(index["cameras"], pool.map(write_feature_image, index["cameras"])):
+                scales[cam_id], first_octave[cam_id] = scale, octave
         # Extraction units: a camera with intrinsics alone (its own COLMAP camera, OPENCV); cameras
         # without that share a lens (intrinsics_group: one photographer's camera moved around) as one
         # SIMPLE_RADIAL camera estimated from all their photos; any other uncalibrated camera alone.
@@ -173,6 +198,11 @@ class Sfm(Stage):
             shared = cam_id not in intrinsics and groups.get(cam_id) and \
                 sum(1 for c, g in groups.items() if g == groups[cam_id] and c not in intrinsics) > 1
             units.setdefault(f"group {groups[cam_id]}" if shared else cam_id, []).append(cam_id)
+        octaves = sorted(set(first_octave.values()))
+        how = {(-1,): "each image doubled first", (0,): "at each image's own resolution"}.get(
+            tuple(octaves), f"doubled for images up to {cfg.upsample_max_size} px")
+        longest = max(max(e["width"], e["height"]) * scales[c] for c, e in index["cameras"].items())
+        ctx.say(f"SIFT on images of up to {longest:.0f} px, {how} (first_octave {cfg.first_octave})")
         for unit, cams in ctx.progress(units.items(), total=len(units), desc="features"):
             reader = pycolmap.ImageReaderOptions()
             cam_id = cams[0]
@@ -184,9 +214,10 @@ class Sfm(Stage):
             if cfg.use_masks:
                 reader.mask_path = str(masks_dir)
             extraction = pycolmap.FeatureExtractionOptions()
-            extraction.num_threads = 1  # see _map: one thread, one answer
+            extraction.num_threads = cfg.num_threads
             extraction.sift.max_num_features = cfg.max_features
             extraction.sift.peak_threshold = cfg.peak_threshold
+            extraction.sift.first_octave = first_octave[cam_id]
             mode = pycolmap.CameraMode.SINGLE if len(cams) > 1 else pycolmap.CameraMode.PER_IMAGE
             pycolmap.extract_features(database, images_dir, image_names=[f"{c}.png" for c in cams],
                                       camera_mode=mode, reader_options=reader,
@@ -266,15 +297,16 @@ class Sfm(Stage):
             image = np.median(shots, axis=0).astype(np.float32) / 65535.0
         else:
             image = shots[entry["best_shot"]].astype(np.float32) / 65535.0
-        gray = to_display_u8(luminance(image))
+        lum = luminance(image)
+        del image
         mask = cv2.imread(str(ingest.dir / entry["mask"]), cv2.IMREAD_GRAYSCALE)
-        scale = min(1.0, cfg.max_image_size / max(gray.shape))
-        if scale < 1.0:
-            size = (int(round(gray.shape[1] * scale)), int(round(gray.shape[0] * scale)))
-            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        scale = min(1.0, cfg.max_image_size / max(lum.shape))
+        if scale < 1.0:  # averaged in linear light, then encoded
+            size = (int(round(lum.shape[1] * scale)), int(round(lum.shape[0] * scale)))
+            lum = cv2.resize(lum, size, interpolation=cv2.INTER_AREA)
             mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
             scale = size[0] / entry["width"]
-        return gray, mask, scale
+        return to_display_u8(lum), mask, scale
 
     def _reconstruct(self, pycolmap, cfg, ctx, database, images_dir, work, n_images: int, refine: bool):
         """Match and map (again with guided matching if `guided_matching` asks for it); the model
@@ -445,20 +477,40 @@ class Sfm(Stage):
             db.clear_two_view_geometries()
             db.close()
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = 1  # see _map: one thread, one answer
+        matching.num_threads = cfg.num_threads
         matching.guided_matching = guided
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = cfg.seed  # fixed: the same answer for any number of threads
         mode = cfg.matching
         if mode == "auto":
-            mode = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+            mode = "exhaustive" if n_images <= cfg.exhaustive_max_images else "retrieval"
+        if mode == "retrieval":
+            from .retrieval import retrieval_pairs
+
+            db = pycolmap.Database.open(str(database))
+            images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+            descriptors = [np.asarray(db.read_descriptors(im.image_id).data) for im in images]
+            db.close()
+            pairs = retrieval_pairs(descriptors, cfg.retrieval_neighbours, seed=cfg.seed)
+            pair_list = database.parent / "pairs.txt"
+            pair_list.write_text("".join(f"{images[i].name} {images[j].name}\n" for i, j in pairs))
+            full = n_images * (n_images - 1) // 2
+            ctx.say(f"matching {n_images} images (retrieval: {len(pairs)} of the {full} pairs, "
+                    f"{cfg.retrieval_neighbours} neighbours each{', guided' if guided else ''})")
+            pycolmap.match_image_pairs(database, matching_options=matching,
+                                       pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_list)),
+                                       verification_options=verification, device=pycolmap.Device.cpu)
+            return
         ctx.say(f"matching {n_images} images ({mode}{', guided' if guided else ''})")
         if mode == "exhaustive":
-            pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.loop_detection = False
             pairing.overlap = 10
             pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                      device=pycolmap.Device.cpu)
+                                      verification_options=verification, device=pycolmap.Device.cpu)
 
     @staticmethod
     def _map(pycolmap, cfg, ctx, database, images_dir, out, n_images, refine):
@@ -470,8 +522,10 @@ class Sfm(Stage):
             ctx.say("global mapping")
             return pycolmap.global_mapping(database, images_dir, out, options)
         options = pycolmap.IncrementalPipelineOptions()
-        # One thread in extraction, matching and mapping: with two, the poses differed from run
-        # to run (measured up to 1.5° worst camera on tiny); a cache needs one answer per key.
+        # One thread: a second one made mapping no faster on 11 real 6 MP photos, and a cache
+        # needs one answer per key. COLMAP's bundle-adjustment schedule is kept: fewer local
+        # iterations and global adjustments mapped 6 MP photos 40 % faster but broke tiny seed 4
+        # (16 of 16 registered, 10.6° median error).
         options.num_threads = 1
         options.random_seed = cfg.seed
         options.min_model_size = min(3, n_images)
@@ -644,26 +698,9 @@ class Sfm(Stage):
         gt = json.loads(ctx.input_path(rel).read_text())
         scene_rel = f"{gt_dir}/scene.json"
         diag = json.loads(ctx.input_path(scene_rel).read_text())["bbox_diagonal"] if scene_rel in ctx.declared_inputs else None
-        sim3, ids = align_to_ground_truth(cameras, gt)
-        if sim3 is None:
+        out, ids = pose_errors(cameras, gt, diag, stage_frame=frame.get("kind") == "stage")
+        if not out:
             ctx.skip_substep("pose accuracy", f"only {len(ids)} cameras registered (3 needed to align)")
-            return {}
-        s, Ra, ta = sim3
-        est_c = np.array([cameras[k]["center"] for k in ids])
-        gt_c = np.array([gt[k]["center"] for k in ids])
-        rot_err = [rotation_angle_deg(np.array(cameras[k]["R"]) @ Ra.T @ np.array(gt[k]["R"]).T) for k in ids]
-        aligned = (s * (Ra @ est_c.T)).T + ta
-        norm = diag or float(np.linalg.norm(gt_c.max(axis=0) - gt_c.min(axis=0)))
-        centre_err = np.linalg.norm(aligned - gt_c, axis=1) / norm
-        out = {"sfm.rot_err_deg_median": float(np.median(rot_err)), "sfm.rot_err_deg_max": float(np.max(rot_err)),
-               "sfm.center_err_rel_median": float(np.median(centre_err)),
-               "sfm.center_err_rel_max": float(np.max(centre_err))}
-        if frame.get("kind") == "stage":  # the synthetic world frame is the stage frame: no alignment
-            raw = np.linalg.norm(est_c - gt_c, axis=1) / norm
-            raw_rot = [rotation_angle_deg(np.array(cameras[k]["R"]) @ np.array(gt[k]["R"]).T) for k in ids]
-            out.update({"sfm.stage_center_err_rel_median": float(np.median(raw)),
-                        "sfm.stage_rot_err_deg_median": float(np.median(raw_rot)),
-                        "sfm.stage_scale_err": float(abs(1.0 / s - 1.0))})
         return out
 
 

@@ -66,6 +66,10 @@ class FieldSpec:
     use_lighting: bool = True
     use_material: bool = True
     material_names: list = field(default_factory=list)
+    appearance_codes: int = 0
+    """Without lighting: one learned appearance code per training pattern (0 = none), as
+    nerfstudio's per-image appearance embedding; renders use their mean."""
+    appearance_dim: int = 16
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -102,7 +106,10 @@ class GarmentField(nn.Module):
         self.indirect_ray = nn.Linear(g + dm + sh, spec.indirect_hidden)
         self.indirect_light = nn.Linear(4, spec.indirect_hidden, bias=False)
         self.indirect = nn.Sequential(nn.ReLU(), nn.Linear(spec.indirect_hidden, 3))
-        self.unlit = nn.Sequential(nn.Linear(g + dm + sh, hdim), nn.ReLU(), nn.Linear(hdim, 3))
+        na = spec.appearance_dim if spec.appearance_codes > 0 else 0
+        self.unlit = nn.Sequential(nn.Linear(g + dm + sh + na, hdim), nn.ReLU(), nn.Linear(hdim, 3))
+        if na:
+            self.pattern_codes = nn.Parameter(torch.zeros(spec.appearance_codes, na))
         self.log_exposure = nn.Parameter(torch.zeros(()))
         if spec.max_displacement > 0:
             # The mesh is a few mm off the cloth: each view then reads the texture at a different
@@ -246,11 +253,22 @@ class GarmentField(nn.Module):
         total = scale * (direct + surf["gamma"][:, None, None] * indirect)
         return {"direct": direct, "indirect": indirect, "total": total}
 
-    def unlit_colour(self, rays: dict, march: dict, surf: dict) -> torch.Tensor:
-        """The ablation without the lighting input: one colour per ray whatever the pattern."""
+    def unlit_colour(self, rays: dict, march: dict, surf: dict, n_patterns: int | None = None) -> torch.Tensor:
+        """The field without the lighting input: one colour per ray whatever the pattern (R, 3).
+        With appearance codes, while training on their `n_patterns` patterns: a colour per ray and
+        pattern (R, P, 3); otherwise the codes' mean (R, 3), as nerfstudio renders a new view."""
         sh = sh_encode(-rays["dirs"], self.spec.sh_degree)
-        c = F.softplus(self.unlit(torch.cat([march["h"], surf["m"], sh], dim=-1)) - 2.0)
-        return c * march["acc"][:, None]
+        feats = torch.cat([march["h"], surf["m"], sh], dim=-1)
+        if self.spec.appearance_codes <= 0:
+            return F.softplus(self.unlit(feats) - 2.0) * march["acc"][:, None]
+        codes = self.pattern_codes
+        if not (self.training and n_patterns == codes.shape[0]):
+            code = codes.mean(dim=0, keepdim=True).to(feats.dtype)
+            return F.softplus(self.unlit(torch.cat([feats, code.expand(feats.shape[0], -1)], dim=-1)) - 2.0) \
+                * march["acc"][:, None]
+        R, P = feats.shape[0], codes.shape[0]
+        x = torch.cat([feats[:, None, :].expand(R, P, -1), codes.to(feats.dtype)[None].expand(R, P, -1)], dim=-1)
+        return F.softplus(self.unlit(x) - 2.0) * march["acc"][:, None, None]
 
 
 def pattern_colours(responses: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -204,7 +204,8 @@ def forward_rays(model: GarmentField, rays: dict, vis: torch.Tensor, lights: dic
         colours = pattern_colours(resp["total"].float(), weights)
     else:
         resp = None
-        colours = model.unlit_colour(rays, march, surf).float()[:, None, :].expand(-1, weights.shape[0], 3)
+        c = model.unlit_colour(rays, march, surf, weights.shape[0]).float()
+        colours = c if c.dim() == 3 else c[:, None, :].expand(-1, weights.shape[0], 3)
     return {"march": march, "surf": surf, "resp": resp, "colours": colours}
 
 
@@ -306,9 +307,13 @@ def psnr_from_mse(mse: float) -> float:
 
 
 def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: float, resume: Path | None = None,
-          progress=lambda it, **k: it, stop_after: int | None = None, meta: dict | None = None) -> dict:
+          progress=lambda it, **k: it, stop_after: int | None = None, meta: dict | None = None,
+          probe=None, probe_every: int = 0) -> dict:
     """Train for `s.steps` steps. With `resume`, a checkpoint there (same `meta`) is continued and
-    a new one is written every `checkpoint_every` steps; `stop_after` simulates an interruption."""
+    a new one is written every `checkpoint_every` steps; `stop_after` simulates an interruption.
+    With `probe` (model → dict of figures) and `probe_every` > 0, the model is probed every that
+    many steps and after the last: `curve` holds {step, seconds, **figures}, seconds being the
+    training time so far (the probes' own time is not counted)."""
     dev = s.device
     model.to(dev)
     opt = make_optimizer(model, s)
@@ -316,7 +321,7 @@ def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: fl
     gen = torch.Generator().manual_seed(s.seed)
     lights_t = data.lights.torch(dev)
     weights_t = data.weights.to(dev)
-    start, elapsed, history = 0, 0.0, []
+    start, elapsed, history, curve = 0, 0.0, [], []
     if resume is not None and (resume / "train_state.pt").is_file():
         state = torch.load(resume / "train_state.pt", weights_only=True, map_location=dev)
         if state.get("meta") == json.dumps(meta or {}, sort_keys=True):
@@ -324,6 +329,7 @@ def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: fl
             opt.load_state_dict(state["optimizer"])
             gen.set_state(state["generator"])
             start, elapsed, history = int(state["step"]), float(state["elapsed"]), json.loads(state["history"])
+            curve = json.loads(state.get("curve", "[]"))
     if start == 0:
         with torch.no_grad():  # exposure: match the mean brightness of a first batch
             ids = sample_patches(data, 256, 1, torch.Generator().manual_seed(s.seed + 1)).reshape(-1)
@@ -350,17 +356,24 @@ def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: fl
                             "train_psnr": psnr_from_mse(float(mse.detach())),
                             **{k: float(v.detach()) for k, v in losses.items()}})
         done = step + 1
+        if probe is not None and probe_every > 0 and (done % probe_every == 0 or done == s.steps):
+            paused = time.perf_counter()
+            figures = probe(model)
+            model.train()
+            curve.append({"step": done, "seconds": elapsed + paused - t0, **figures})
+            t0 += time.perf_counter() - paused  # the probe's time is not training time
         if resume is not None and (done % s.checkpoint_every == 0 or (stop_after is not None and done == stop_after)):
             resume.mkdir(parents=True, exist_ok=True)
             state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                      "step": done, "elapsed": elapsed + time.perf_counter() - t0, "history": json.dumps(history),
+                     "curve": json.dumps(curve),
                      "meta": json.dumps(meta or {}, sort_keys=True)}
             torch.save(state, resume / "train_state.tmp")
             (resume / "train_state.tmp").replace(resume / "train_state.pt")
         if stop_after is not None and done >= stop_after:
             raise KeyboardInterrupt(f"stopped after step {done} (simulated interruption)")
     model.eval()
-    return {"seconds": elapsed + time.perf_counter() - t0, "history": history, "resumed_from": start}
+    return {"seconds": elapsed + time.perf_counter() - t0, "history": history, "resumed_from": start, "curve": curve}
 
 
 @torch.no_grad()

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from pipeline.bench import QUICK_SETTINGS, fit_power_law, pareto_front
+from pipeline.bench import QUICK_SETTINGS, Point, fit_power_law, pareto_front, peer_comparison
 from pipeline.cli import main
 from pipeline.registry import default_registry
 
@@ -55,7 +55,7 @@ def test_quick_bench_records_every_setting_through_the_runner(quick):
     result = json.loads((quick / "bench.json").read_text())
     assert result["quick"] is True and result["sizes"] == ["tiny"]
     assert result["captures"]["tiny"]["cameras"] == 16 and result["captures"]["tiny"]["N"] > 0
-    points = result["points"]
+    points = [p for p in result["points"] if p["kind"] != "peer"]
     assert [(p["stage"], p["setting"]) for p in points] == [(s.stage, s.name) for s in QUICK_SETTINGS]
     for p in points:
         assert p["status"] == "ran", p
@@ -73,8 +73,8 @@ def test_quick_bench_fronts_match_the_recorded_points(quick):
     result = json.loads((quick / "bench.json").read_text())
     for group, front in result["analysis"]["fronts"].items():
         size, stage, kind = group.split("/")
-        pts = [p for p in result["points"] if (p["size"], p["stage"], p["kind"]) == (size, stage, kind)
-               and p["status"] != "failed" and not p["incomplete"]]
+        pts = [p for p in result["points"] if (p["size"], p["stage"]) == (size, stage)
+               and {"peer": "stage"}.get(p["kind"], p["kind"]) == kind and p["status"] != "failed" and not p["incomplete"]]
         assert [p["setting"] for p in pts] == front["points"]
         expect = pareto_front([(p["seconds"], p["value"]) for p in pts], front["higher_is_better"])
         assert front["front"] == [pts[i]["setting"] for i in expect]
@@ -86,13 +86,64 @@ def test_quick_bench_fronts_match_the_recorded_points(quick):
                            and (b["seconds"], b["value"]) != (a["seconds"], a["value"]) for b in pts)
 
 
+def test_quick_bench_runs_the_peers_beside_ours(quick):
+    """COLMAP's defaults on the same photos and OpenCV's calibrateCamera on the same corners run in
+    the same bench, scored with the stages' metrics, and the peers table sets them against ours."""
+    result = json.loads((quick / "bench.json").read_text())
+    peers = {(p["stage"], p["setting"]): p for p in result["points"] if p["kind"] == "peer"}
+    assert set(peers) == {("sfm", "COLMAP defaults"), ("calibrate", "OpenCV calibrateCamera")}
+    for p in peers.values():
+        assert p["status"] == "ran", p
+        assert p["seconds"] > 0 and p["peak_rss_mb"] > 50
+    calib = peers[("calibrate", "OpenCV calibrateCamera")]
+    assert calib["metrics"]["calibrate.cameras"] == 16 and math.isfinite(calib["value"])
+    colmap = peers[("sfm", "COLMAP defaults")]
+    assert colmap["metrics"]["sfm.images"] == 16
+    # On tiny's plain renders COLMAP's defaults (contrast threshold, 30 inliers) register only a
+    # few cameras (measured: 2 of 16, too few to score): the point is kept, marked incomplete.
+    if colmap["metrics"]["sfm.registered"] < 16:
+        assert colmap["incomplete"] == f"sfm.registered = {colmap['metrics']['sfm.registered']} but sfm.images = 16"
+    else:
+        assert math.isfinite(colmap["value"])
+    rows = {r["stage"]: r for r in result["analysis"]["peers"]}
+    assert set(rows) == {"sfm", "calibrate"}
+    for stage, r in rows.items():
+        assert r["ours"] == "default" and r["speedup"] == pytest.approx(r["peer_seconds"] / r["ours_seconds"])
+    assert isinstance(rows["calibrate"]["ours_better"], bool)
+    logs = list((quick / "peers").glob("*/peer.log"))
+    assert logs and any("Feature extraction" in p.read_text() or "Extract" in p.read_text() for p in logs)
+
+
+def test_peer_comparison_against_the_first_setting_by_hand():
+    def pt(stage, setting, kind, seconds, value, **kw):
+        return Point(size="tiny", stage=stage, setting=setting, overrides=[], preset="fast", status="ran",
+                     seconds=seconds, value=value, kind=kind, **kw)
+
+    points = [pt("sfm", "default", "stage", 2.0, 0.1), pt("sfm", "features_1024", "stage", 1.0, 0.3),
+              pt("sfm", "COLMAP defaults", "peer", 5.0, 0.2),
+              pt("nerf", "steps_100", "stage", 10.0, 25.0), pt("nerf", "no lighting", "peer", 8.0, 20.0),
+              pt("normals", "default", "stage", 9.0, 5.0),
+              pt("normals", "default: estimator ls", "substep", 0.5, 12.0),
+              pt("normals", "default: estimator robust", "substep", 2.0, 6.0)]
+    rows = {r["stage"]: r for r in peer_comparison(points)}
+    assert rows["sfm"]["ours"] == "default" and rows["sfm"]["speedup"] == pytest.approx(2.5)
+    assert rows["sfm"]["ours_better"] is True  # 0.1° against 0.2°
+    assert rows["nerf"]["speedup"] == pytest.approx(0.8) and rows["nerf"]["ours_better"] is True  # PSNR: higher
+    assert rows["normals"]["ours"] == "default: estimator robust" and rows["normals"]["peer"] == "default: estimator ls"
+    assert rows["normals"]["speedup"] == pytest.approx(0.25) and rows["normals"]["ours_better"] is True
+    failed = [pt("sfm", "default", "stage", 2.0, 0.1), Point(size="tiny", stage="sfm", setting="COLMAP defaults",
+                                                              overrides=[], preset="", status="failed", kind="peer")]
+    assert peer_comparison(failed) == []
+
+
 def test_quick_bench_again_is_served_from_the_cache(quick, tiny_capture, capsys):
     code = main(["bench", "--quick", "--out", str(quick), "--capture", f"tiny={tiny_capture}", "--stages", "sfm"],
                 registry=default_registry())
     assert code == 0
     result = json.loads((quick / "bench.json").read_text())
     assert {p["stage"] for p in result["points"]} == {"sfm"}
-    assert {p["status"] for p in result["points"]} == {"cached"}
+    assert {p["status"] for p in result["points"] if p["kind"] != "peer"} == {"cached"}
+    assert [p["status"] for p in result["points"] if p["kind"] == "peer"] == ["ran"]  # a peer is timed anew
     assert "| tiny | sfm | default |" in capsys.readouterr().out
 
 

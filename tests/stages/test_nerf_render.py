@@ -241,3 +241,39 @@ def test_raw_appearance_outputs_are_returned_only_while_training():
     assert torch.allclose(params["albedo"], torch.sigmoid(params["logits"][:, 0:3]) * 0.95)
     model.eval()
     assert "logits" not in model.surface_params(h)
+
+
+def test_appearance_codes_give_each_training_pattern_its_colour_and_renders_their_mean():
+    """The nerfstudio-style peer: no lighting model, one learned code per training pattern; a
+    render (eval) uses the codes' mean, as nerfstudio renders a new view."""
+    torch.manual_seed(0)
+    spec = FieldSpec(bbox_min=[-1, -1, -1], bbox_max=[1, 1, 1], levels=4, log2_table=10, base_resolution=4,
+                     max_resolution=32, hidden=16, density_bias=3.0, use_lighting=False, appearance_codes=3,
+                     appearance_dim=4)
+    model = GarmentField(spec)
+    _, rays = _toy_field_and_rays()
+    with torch.no_grad():
+        model.pattern_codes.copy_(torch.tensor([[1.0, 0, 0, 0], [0, 2.0, 0, 0], [0, 0, -1.0, 0.5]]))
+    lights = {"pos": torch.zeros(1, 3), "is_point": torch.tensor([True]), "intensity": torch.ones(1, 3)}
+    W = torch.ones(3, 1, 3)
+    vis = torch.ones(64, 1)
+    s = TrainSettings(samples=4)
+    model.train()
+    with torch.no_grad():
+        per_pattern = forward_rays(model, rays, vis, lights, W, s, 0.05, jitter=False)["colours"]
+    assert per_pattern.shape == (64, 3, 3) and torch.isfinite(per_pattern).all()
+    assert not torch.allclose(per_pattern[:, 0], per_pattern[:, 1])  # the code changes the colour
+    model.eval()
+    with torch.no_grad():
+        out = forward_rays(model, rays, vis, lights, W[:2], s, 0.05, jitter=False)
+        march = model.march(rays, 4, 0.05, False, True)
+        surf = model.surface(rays, march)
+        feats = torch.cat([march["h"], surf["m"], sh_encode(-rays["dirs"], spec.sh_degree)], dim=-1)
+        mean = model.pattern_codes.mean(0, keepdim=True).expand(64, -1)
+        expect = torch.nn.functional.softplus(model.unlit(torch.cat([feats, mean], -1)) - 2.0) * march["acc"][:, None]
+    assert out["colours"].shape == (64, 2, 3)
+    assert torch.allclose(out["colours"][:, 0], expect, atol=1e-6) and torch.allclose(out["colours"][:, 1], expect)
+    # a capture's new pattern count during training (not the codes' number) also takes the mean
+    model.train()
+    with torch.no_grad():
+        assert forward_rays(model, rays, vis, lights, W[:2], s, 0.05, jitter=False)["colours"].shape == (64, 2, 3)

@@ -1,6 +1,8 @@
-"""Real multi-view photos: the Middlebury temple of the corpus (16 photos with published poses,
-tests/data/real/middlebury_temple), imported with `pipeline init` and posed by sfm with its
-defaults; compared with COLMAP's defaults (pycolmap) on the same photos, run here."""
+"""Real multi-view photos of the corpus with published poses: the Middlebury temple (16 photos,
+tests/data/real/middlebury_temple) and Strecha's fountain-P11 (11 photos downsampled to
+1024×683, tests/data/real/strecha_fountain), imported with `pipeline init` and posed by sfm
+with its defaults; compared with COLMAP's defaults (pycolmap) on the same photos, run here.
+Registration and accuracy only: speed is measured by `pipeline bench` on the full-size photos."""
 
 from __future__ import annotations
 
@@ -16,11 +18,13 @@ from pipeline.registry import default_registry
 from stages.geometry import rotation_angle_deg, umeyama
 from tests.stages.conftest import stage_dir
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "real" / "middlebury_temple"
+REAL = Path(__file__).resolve().parents[1] / "data" / "real"
+DATA = REAL / "middlebury_temple"
+FOUNTAIN = REAL / "strecha_fountain"
 
 
-def _reference() -> dict:
-    return json.loads((DATA / "ground_truth" / "cameras.json").read_text())
+def _reference(data: Path = DATA) -> dict:
+    return json.loads((data / "ground_truth" / "cameras.json").read_text())
 
 
 def _rotation_errors(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: dict) -> np.ndarray:
@@ -32,31 +36,27 @@ def _rotation_errors(poses: dict[str, tuple[np.ndarray, np.ndarray]], ref: dict)
     return np.array([rotation_angle_deg(np.array(ref[k]["R"]).T @ poses[k][0] @ R_align.T) for k in ids])
 
 
-@pytest.fixture(scope="module")
-def ours(tmp_path_factory):
-    root = tmp_path_factory.mktemp("temple")
+def _run_ours(root: Path, data: Path) -> tuple[Path, Path]:
     capture = root / "cap"
-    assert main(["init", str(DATA / "images"), "--out", str(capture), "--ground-truth", str(DATA / "ground_truth")],
+    assert main(["init", str(data / "images"), "--out", str(capture), "--ground-truth", str(data / "ground_truth")],
                 registry=default_registry()) == 0
     work = root / "work"
     assert main(["run", str(capture), "--work", str(work), "--only", "ingest,sfm"], registry=default_registry()) == 0
     return capture, work
 
 
-@pytest.fixture(scope="module")
-def colmap_defaults(tmp_path_factory):
+def _run_colmap_defaults(root: Path, data: Path) -> tuple[dict, int]:
     """COLMAP's defaults on the same photos: one SIMPLE_RADIAL camera, exhaustive matching,
     incremental mapping, the largest model."""
     import pycolmap
 
-    root = tmp_path_factory.mktemp("temple_colmap")
     db = root / "database.db"
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
-    pycolmap.extract_features(db, DATA / "images", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+    pycolmap.extract_features(db, data / "images", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               device=pycolmap.Device.cpu)
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    models = pycolmap.incremental_mapping(db, DATA / "images", root / "sparse")
+    models = pycolmap.incremental_mapping(db, data / "images", root / "sparse")
     model = max(models.values(), key=lambda m: m.num_reg_images())
     poses = {}
     for image_id in model.reg_image_ids():
@@ -64,6 +64,16 @@ def colmap_defaults(tmp_path_factory):
         pose = image.cam_from_world()
         poses[image.name.rsplit(".", 1)[0]] = (np.array(pose.rotation.matrix()), np.array(pose.translation))
     return poses, model.num_points3D()
+
+
+@pytest.fixture(scope="module")
+def ours(tmp_path_factory):
+    return _run_ours(tmp_path_factory.mktemp("temple"), DATA)
+
+
+@pytest.fixture(scope="module")
+def colmap_defaults(tmp_path_factory):
+    return _run_colmap_defaults(tmp_path_factory.mktemp("temple_colmap"), DATA)
 
 
 def test_init_makes_one_camera_per_photo_sharing_a_lens(ours):
@@ -102,3 +112,19 @@ def test_ingest_sees_the_temples_dark_background(ours):
     kinds = {e["background"]["kind"] for e in index["cameras"].values()}
     assert kinds == {"dark"}
     assert all(e["mask_source"].startswith("estimated") for e in index["cameras"].values())
+
+
+def test_fountain_registers_every_photo_more_accurately_than_colmap_defaults(tmp_path_factory):
+    """Strecha fountain-P11 at 1024×683 (a lit scene: full-frame masks). Measured: COLMAP defaults
+    11 of 11, median 0.46°, max 0.50°; the stage 11 of 11, median 0.13°, max 0.17°."""
+    _, work = _run_ours(tmp_path_factory.mktemp("fountain"), FOUNTAIN)
+    ref = _reference(FOUNTAIN)
+    cameras = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
+    assert len(cameras) == 11 and all(c["registered"] for c in cameras.values())
+    mine = _rotation_errors({k: (np.array(c["R"]), np.array(c["t"])) for k, c in cameras.items()}, ref)
+    base_poses, _ = _run_colmap_defaults(tmp_path_factory.mktemp("fountain_colmap"), FOUNTAIN)
+    base = _rotation_errors(base_poses, ref)
+    assert len(base_poses) <= len(cameras)
+    assert np.median(mine) <= np.median(base) and mine.max() <= base.max(), (mine, base)
+    index = json.loads((stage_dir(work, "ingest") / "index.json").read_text())
+    assert {e["background"]["kind"] for e in index["cameras"].values()} == {"lit"}

@@ -43,9 +43,9 @@ def test_tiny_rig_registers_with_small_pose_error(tiny_sfm):
     # points, measured on seed 0: 0.12° median and 0.23° worst camera, centres 0.29 % of the
     # diagonal (without the board: 0.82° and 2.9°). The worst camera depends on the mapper's
     # floating-point path: on an AMD EPYC machine seeds 0 and 2 gave 0.19° median and 1.43° worst
-    # (cam05, of the initial pair, 52 mm off), seed 1 0.11° and 0.30°; two threads gave up to 1.5°
-    # (see `Sfm._map`). A failed registration is off by many degrees. `small` is the set held to
-    # the 0.1° target (0.031° median, 0.075° worst on that machine).
+    # (cam05, of the initial pair, 52 mm off), seed 1 0.11° and 0.30°. A failed registration is off
+    # by many degrees. `small` is the set held to the 0.1° target (0.031° median, 0.075° worst on
+    # that machine).
     assert metrics["sfm.rot_err_deg_median"] < 0.4
     assert metrics["sfm.rot_err_deg_max"] < 2.0
     assert metrics["sfm.center_err_rel_median"] < 0.01
@@ -111,6 +111,24 @@ def test_raw_capture_gives_the_same_poses(tiny_raw_capture, tiny_sfm, tmp_path, 
     ref = json.loads(next((tiny_sfm / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
     gaps = [np.linalg.norm(np.subtract(raw[k]["center"], ref[k]["center"])) for k in ref if ref[k]["registered"]]
     assert np.median(gaps) < 0.03
+
+
+def test_poses_do_not_depend_on_the_thread_count_and_retrieval_registers_the_rig(tiny_capture, tiny_sfm,
+                                                                              tmp_path, capsys):
+    """Extraction and matching run on every core (`num_threads` -1, the default): each image's
+    features and each pair's seeded verification are computed alone, so one thread gives the same
+    poses. Retrieval matching (each image with its 10 most similar: 92 of the 120 pairs) registers the
+    whole ring too (measured: 16 of 16, 0.098° median; 6 neighbours leave 7 cameras out)."""
+    work = tmp_path / "work"
+    run_to_sfm(tiny_capture, work, capsys, "--set", "sfm.num_threads=1")
+    one = json.loads(next((work / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
+    ref = json.loads(next((tiny_sfm / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
+    assert one == ref
+    stages, metrics, _ = run_to_sfm(tiny_capture, work, capsys, "--set", "sfm.matching=retrieval",
+                                    "--set", "sfm.retrieval_neighbours=10")
+    log = Path(stages["sfm"]["log"]).read_text()
+    assert "(retrieval: " in log and "of the 120 pairs, 10 neighbours each" in log
+    assert metrics["sfm.registered"] == 16 and metrics["sfm.rot_err_deg_median"] < 0.4
 
 
 def _sub_capture(source: Path, target: Path, cameras: list[str]) -> Path:
