@@ -431,7 +431,7 @@ def plot(result: dict, out: Path) -> list[Path]:
             ax.plot([c["seconds"] for c in p.curve], [c["test_psnr"] for c in p.curve], "o-", ms=3,
                     label=f"{p.size} {p.setting} (final {p.value:.2f} dB)" if _finite(p.value) else f"{p.size} {p.setting}")
         ax.set_xlabel("training seconds (probes not counted)")
-        ax.set_ylabel("test PSNR (dB, sRGB, one ray per pixel)")
+        ax.set_ylabel("test PSNR (dB, sRGB)")
         ax.set_title("Radiance field: time to quality", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

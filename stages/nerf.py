@@ -130,7 +130,7 @@ class NerfConfig:
     """Use the light labels (off: one colour per ray whatever the pattern; the ablation)."""
     curve_points: int = option(0)
     """Probes of the test PSNR during training, evenly spaced (0: none): the time-to-quality curve
-    in `train_log.json` (`curve`: step, training seconds, test_psnr at one ray per pixel)."""
+    in `train_log.json` (`curve`: step, training seconds, test_psnr as the final evaluation renders)."""
     appearance_codes: bool = option(False)
     """With `use_lighting` off: learn one appearance code per training pattern, as nerfstudio does
     per image (the peer baseline in `pipeline bench`); test patterns render with the mean code."""
@@ -270,7 +270,7 @@ def swatch_codes(paths: list, dim: int, seed: int = 0) -> torch.Tensor:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "10"
+    version = "11"
     upstream = ("ingest", "sfm", "mesh", "normals")
     optional_upstream = ("normals",)
     config_class = NerfConfig
@@ -473,8 +473,8 @@ class Nerf(Stage):
     def _probe(self, ctx, s, caster, cams_doc, index, test_cams, half_width, shadow_offset, margin,
                max_cameras: int = 2):
         """A function model → {"test_psnr"}: the display-space PSNR over the garment of up to
-        `max_cameras` test cameras under the static test patterns, one ray per pixel (the final
-        evaluation supersamples, so its figure is a little higher); None without such shots."""
+        `max_cameras` test cameras under the static test patterns, rendered as the final evaluation
+        renders them (its sub-pixel and silhouette supersampling); None without such shots."""
         import cv2
         from .radiance.data import LightTable, pattern_lights, pattern_matrix
         from .radiance.metrics import mse, to_display
@@ -504,7 +504,9 @@ class Nerf(Stage):
         def probe(model) -> dict:
             err, n = 0.0, 0
             for cam, lights, W, gts, mask in views:
-                preds = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin)
+                preds = render_view(model, cam, caster, lights, W, s, half_width, shadow_offset, margin,
+                                    edge_supersample=ctx.config.edge_supersample,
+                                    pixel_supersample=ctx.config.pixel_supersample)
                 for pred, gt in zip(preds, gts):
                     e = mse(to_display(pred), gt, mask)
                     err, n = err + e[0], n + e[1]

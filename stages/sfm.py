@@ -66,19 +66,15 @@ class SfmConfig:
     exhaustive_max_images: int = option(20)
     """Largest rig matched exhaustively under `matching: auto`."""
     retrieval_neighbours: Annotated[int, Field(ge=1)] = option(15)
-    """Images each image is matched with under retrieval (pairs are kept when either side picks
-    the other); more finds more overlap at a linear cost. On Strecha's castle-P30 (30 real 6 MP
-    photos): 15 matched 314 of the 435 pairs, 0.058° median rotation error (exhaustive 0.068°, 10
-    neighbours 0.126°)."""
+    """Images each image is matched with under retrieval (a pair is kept when either side picks the
+    other); more finds more overlap at a linear cost."""
     mapper: Literal["incremental", "global"] = option("incremental")
     """COLMAP's incremental mapper or the global (GLOMAP) one."""
     refine_intrinsics: bool = option(False)
     """Let bundle adjustment refine calibrated intrinsics (off: they are held fixed)."""
     principal_point_min_views: Annotated[int, Field(ge=0)] = option(8)
     """A lens shared by at least this many uncalibrated cameras (cameras[].intrinsics_group) has its
-    principal point refined by bundle adjustment too, not held at the image centre; 0: never. On
-    the real Middlebury temple (16 photos, principal point 18 px off centre): median rotation
-    error 0.49 deg instead of 0.93 deg."""
+    principal point refined by bundle adjustment too, not held at the image centre; 0: never."""
     use_masks: bool = option(True)
     """Extract features only on the garment (ingest masks, dilated)."""
     peak_threshold: float = option(0.004)

@@ -22,7 +22,7 @@ from tests.stages.conftest import CHAIN, run_stages, stage_dir
 # Small and short: 8-level hash grid, 1024-ray batches, 60 steps (~70 s training on 2 cores under
 # load 12; much less on an idle machine).
 FAST = ["nerf.steps=60", "nerf.batch_rays=1024", "nerf.levels=8", "nerf.log2_table=14", "nerf.max_resolution=512",
-        "nerf.checkpoint_every=40", "nerf.render_previews=2", "nerf.curve_points=3"]
+        "nerf.checkpoint_every=40", "nerf.render_previews=2", "nerf.curve_points=1"]
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +47,13 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     assert m["nerf.psnr_linear"] > m["nerf.psnr"]  # linear light flatters the dark garment
     log = json.loads((folder / "train_log.json").read_text())
     assert log["history"][-1]["step"] == 60
-    # the time-to-quality curve: 3 probes of the test views, training seconds without the probes
+    # the time-to-quality curve (one probe, after the last step: each probe costs an evaluation;
+    # the spacing is tested in the determinism test), its seconds without the probe's
     curve = log["curve"]
-    assert [c["step"] for c in curve] == [20, 40, 60]
-    assert 0 < curve[0]["seconds"] < curve[1]["seconds"] < curve[2]["seconds"] <= m["nerf.train_seconds"]
-    assert curve[-1]["test_psnr"] == pytest.approx(m["nerf.psnr"], abs=1.5)  # one ray per pixel against supersampled
+    assert [c["step"] for c in curve] == [60]
+    assert 0 < curve[0]["seconds"] <= m["nerf.train_seconds"]
+    # rendered as the final evaluation renders: tiny has one test camera, so the last probe is the figure
+    assert curve[-1]["test_psnr"] == pytest.approx(m["nerf.psnr"], abs=0.01)
     assert all(np.isfinite(h["recon"]) for h in log["history"])  # (batch PSNR itself is too noisy to compare)
     usage = log["material_usage"]  # how the learned assignment splits the garment over the codes
     assert list(usage) == [mat.id for mat in load_manifest(tiny_capture).manifest.materials]

@@ -84,8 +84,8 @@ def test_init_makes_one_camera_per_photo_sharing_a_lens(ours):
 
 
 def test_every_real_photo_registers_at_least_as_accurately_as_colmap_defaults(ours, colmap_defaults):
-    """Measured: COLMAP defaults register 13 of 16 (1230 points, median 0.85°, max 1.28°); the stage
-    all 16 (2371 points, median 0.49°, max 1.45°), the shared lens's principal point refined."""
+    """Measured: COLMAP defaults register 13 of 16 (1231 points, median 0.86°, max 1.30°); the stage
+    all 16 (2359 points, median 0.46°, max 1.20°), the shared lens's principal point refined."""
     _, work = ours
     cameras = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
     assert all(c["registered"] for c in cameras.values()) and len(cameras) == 16
@@ -116,7 +116,7 @@ def test_ingest_sees_the_temples_dark_background(ours):
 
 def test_fountain_registers_every_photo_more_accurately_than_colmap_defaults(tmp_path_factory):
     """Strecha fountain-P11 at 1024×683 (a lit scene: full-frame masks). Measured: COLMAP defaults
-    11 of 11, median 0.46°, max 0.50°; the stage 11 of 11, median 0.13°, max 0.17°."""
+    11 of 11, median 0.49°, max 0.53°; the stage 11 of 11, median 0.086°, max 0.12°."""
     _, work = _run_ours(tmp_path_factory.mktemp("fountain"), FOUNTAIN)
     ref = _reference(FOUNTAIN)
     cameras = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]

@@ -119,10 +119,11 @@ def test_poses_do_not_depend_on_the_thread_count_and_retrieval_registers_the_rig
     features and each pair's seeded verification are computed alone, so one thread gives the same
     poses. Retrieval matching (each image with its 10 most similar: 92 of the 120 pairs) registers the
     whole ring too (measured: 16 of 16, 0.098° median; 6 neighbours leave 7 cameras out)."""
-    work = tmp_path / "work"
-    run_to_sfm(tiny_capture, work, capsys, "--set", "sfm.num_threads=1")
-    one = json.loads(next((work / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
     ref = json.loads(next((tiny_sfm / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
+    work = tmp_path / "work"
+    shutil.copytree(tiny_sfm, work, ignore=shutil.ignore_patterns(".lock"))  # ingest and calibrate stay cached
+    run_to_sfm(tiny_capture, work, capsys, "--force", "sfm", "--set", "sfm.num_threads=1")
+    one = json.loads(next((work / "stages" / "sfm").glob("*/cameras.json")).read_text())["cameras"]
     assert one == ref
     stages, metrics, _ = run_to_sfm(tiny_capture, work, capsys, "--set", "sfm.matching=retrieval",
                                     "--set", "sfm.retrieval_neighbours=10")
