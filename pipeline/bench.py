@@ -156,6 +156,23 @@ def fit_power_law(xs: Sequence[float], ys: Sequence[float]) -> tuple[float, floa
     return alpha, math.exp(my - alpha * mx)
 
 
+def _incomplete(em: ErrorMetric | None, metrics: dict) -> str | None:
+    """Why a point's value does not count (its `complete` pair of metrics differ), or None."""
+    if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
+        a, b = em.complete
+        return f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    return None
+
+
+def _group(kind: str) -> str:
+    """The front a point belongs to: a peer competes with our settings."""
+    return "stage" if kind == "peer" else kind
+
+
+def _fmt(v, spec: str) -> str:
+    return format(v, spec) if _finite(v) else "–"
+
+
 def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -245,9 +262,7 @@ def run_setting(capture: Path, work: Path, setting: Setting, size: str, info: di
                   cpu_seconds=record.get("cpu_seconds"), peak_rss_mb=record.get("peak_rss_mb"),
                   metric=em.metric if em else "", value=metrics.get(em.metric) if em else None,
                   key=report.get("key"), metrics=metrics)
-    if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
-        a, b = em.complete
-        point.incomplete = f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    point.incomplete = _incomplete(em, metrics)
     train_log = record.get("artifacts", {}).get("train_log")
     if train_log and (Path(report["dir"]) / train_log).is_file():
         curve = json.loads((Path(report["dir"]) / train_log).read_text()).get("curve")
@@ -305,9 +320,7 @@ def run_peer(capture: Path, out: Path, size: str, stage: str, peer, stage_report
     seconds = metrics.pop("seconds", None)
     point = Point(**base, status="ran", seconds=seconds, peak_rss_mb=metrics.pop("peak_rss_mb", None),
                   metric=em.metric if em else "", value=metrics.get(em.metric) if em else None, metrics=metrics)
-    if em and em.complete and metrics.get(em.complete[0]) != metrics.get(em.complete[1]):
-        a, b = em.complete
-        point.incomplete = f"{a} = {metrics.get(a)} but {b} = {metrics.get(b)}"
+    point.incomplete = _incomplete(em, metrics)
     log(f"  {size} {stage} peer {peer.name}: {point.seconds if point.seconds is None else f'{point.seconds:.1f}'} s, "
         f"{point.metric} = {point.value if point.value is None else f'{point.value:.4g}'}")
     return point
@@ -350,7 +363,7 @@ def analyse(points: list[Point], sizes: dict[str, dict]) -> dict:
     groups: dict[tuple, list[int]] = {}
     for i, p in enumerate(points):
         if p.status != "failed" and not p.incomplete and not (p.stage == "render" and p.kind == "stage"):
-            groups.setdefault((p.size, p.stage, "stage" if p.kind == "peer" else p.kind), []).append(i)
+            groups.setdefault((p.size, p.stage, _group(p.kind)), []).append(i)
     for (size, stage, kind), idx in groups.items():
         em = ERRORS.get(stage, ErrorMetric(""))
         hib = em.higher_is_better if kind != "substep" else False
@@ -395,7 +408,7 @@ def plot(result: dict, out: Path) -> list[Path]:
                        and p.status != "failed" and _finite(p.seconds) and _finite(p.value)]
                 if not sel or (stage == "render" and kind == "stage"):
                     continue
-                group = "stage" if kind == "peer" else kind
+                group = _group(kind)
                 front = set(result["analysis"]["fronts"].get(f"{sweep}/{stage}/{group}", {}).get("front", []))
                 xs, ys = [p.seconds for p in sel], [p.value for p in sel]
                 label = {"stage": "our settings", "peer": "peers (plain library baselines)",
@@ -528,31 +541,24 @@ def summary_table(result: dict) -> str:
     lines = ["| size | stage | setting | wall s | CPU s | peak MB | error metric | value | Pareto |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for p in result["points"]:
-        group = "stage" if p["kind"] == "peer" else p["kind"]
+        group = _group(p["kind"])
         front = fronts.get(f"{p['size']}/{p['stage']}/{group}", {}).get("front", [])
-
-        def f(v, spec):
-            return format(v, spec) if _finite(v) else "–"
-
         name = f"{p['setting']} (peer)" if p["kind"] == "peer" else p["setting"]
-        lines.append(f"| {p['size']} | {p['stage']} | {name} | {f(p['seconds'], '.2f')} | "
-                     f"{f(p['cpu_seconds'], '.1f')} | {f(p['peak_rss_mb'], '.0f')} | {p['metric']} | "
-                     f"{f(p['value'], '.4g') if p['status'] != 'failed' else 'failed'} | "
+        lines.append(f"| {p['size']} | {p['stage']} | {name} | {_fmt(p['seconds'], '.2f')} | "
+                     f"{_fmt(p['cpu_seconds'], '.1f')} | {_fmt(p['peak_rss_mb'], '.0f')} | {p['metric']} | "
+                     f"{_fmt(p['value'], '.4g') if p['status'] != 'failed' else 'failed'} | "
                      f"{'yes' if p['setting'] in front else ('incomplete' if p.get('incomplete') else '')} |")
     rows = result["analysis"].get("peers", [])
     if rows:
         lines += ["", "| size | stage | ours | s | peer | s | peer s / ours s | metric | ours | peer | ours better |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in rows:
-            def g(v, spec):
-                return format(v, spec) if _finite(v) else "–"
-
             better = {True: "yes", False: "no", None: "–"}[r["ours_better"]]
             if r["ours_incomplete"] or r["peer_incomplete"]:
                 better += " (incomplete: " + "; ".join(x for x in (r["ours_incomplete"], r["peer_incomplete"]) if x) + ")"
-            lines.append(f"| {r['size']} | {r['stage']} | {r['ours']} | {g(r['ours_seconds'], '.2f')} | {r['peer']} | "
-                         f"{g(r['peer_seconds'], '.2f')} | {g(r['speedup'], '.2f')} | {r['metric']} | "
-                         f"{g(r['ours_value'], '.4g')} | {g(r['peer_value'], '.4g')} | {better} |")
+            lines.append(f"| {r['size']} | {r['stage']} | {r['ours']} | {_fmt(r['ours_seconds'], '.2f')} | {r['peer']} | "
+                         f"{_fmt(r['peer_seconds'], '.2f')} | {_fmt(r['speedup'], '.2f')} | {r['metric']} | "
+                         f"{_fmt(r['ours_value'], '.4g')} | {_fmt(r['peer_value'], '.4g')} | {better} |")
     return "\n".join(lines)
 
 
