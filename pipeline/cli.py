@@ -18,7 +18,7 @@ from .errors import InputError, PipelineError, StageFailed, UsageError
 from .fsutil import atomic_write_json
 from .manifest import load_manifest
 from .registry import Registry, default_registry
-from .render_cli import render as render_command
+from .render_cli import export as export_command, render as render_command, view as view_command
 from .runner import Console, Runner, default_work_dir, raise_for_failures, read_json
 
 RUN_OPTIONS_FILE = "run_options.json"
@@ -396,6 +396,8 @@ def config_command(state: AppState, preset, config_file, overrides) -> None:
 
 
 cli.add_command(render_command)
+cli.add_command(export_command)
+cli.add_command(view_command)
 
 
 add_bench_command(cli)

@@ -444,6 +444,178 @@ class Render(Stage):
         return log
 
 
+    # -- `pipeline export` ------------------------------------------------------------------------
+
+    def export_asset(self, capture, config: RenderConfig, upstream: dict, fmt: str, out: Path,
+                     texture_size: str = "1k", variants: bool = False, say=print) -> dict:
+        """Write the garment as `fmt` (glb or obj) to `out`: the mesh unwrapped, textures baked
+        from the trained field, the lights and cameras (glb), and with `variants` one look per
+        material code (glb, `KHR_materials_variants`). Returns the summary it also writes beside
+        the file (`OUT.export.json`)."""
+        import os
+
+        import torch
+        from . import export as ex
+        from ..radiance.data import LightTable
+        if fmt not in ("glb", "obj"):
+            raise UsageError(f"--format {fmt}: one of glb, obj")
+        try:
+            size = ex.texture_size(texture_size)
+        except ValueError as exc:
+            raise UsageError(f"--texture-size {exc}") from None
+        model, extra, caster, cams_doc = self._load(capture, upstream, "cpu")
+        torch.set_num_threads(max(1, config.neural_threads if config.neural_threads > 0 else (os.cpu_count() or 1)))
+        cameras = [dict(v, id=k) for k, v in cams_doc["cameras"].items() if v.get("registered", True)]
+        lights = LightTable.from_capture(capture) if capture.lights else None
+        asset = ex.make_asset(model, extra, caster, lights, cameras, size, variants, capture.manifest.name,
+                              capture.manifest.length_unit, say)
+        if fmt == "obj":
+            asset.lights, asset.cameras, asset.variants = [], [], []
+        written = ex.write_glb(out, asset) if fmt == "glb" else ex.write_obj(out, asset)
+        summary = {**written, "format": fmt, **asset.meta, "lights": len(asset.lights), "cameras": len(asset.cameras)}
+        Path(str(out) + ".export.json").write_text(json.dumps(summary, indent=1))
+        say(f"wrote {out} ({written['bytes'] / 1e6:.1f} MB, textures {written['texture_bytes'] / 1e6:.1f} MB; "
+            f"{asset.meta['faces']} faces, {len(asset.regions)} material region(s), {len(asset.variants)} variant(s), "
+            f"{len(asset.lights)} lights, {len(asset.cameras)} cameras) in {asset.meta['seconds']['total']:.1f} s")
+        return summary
+
+
+    # -- `pipeline view` ----------------------------------------------------------------------------
+
+    def build_viewer(self, capture, config: RenderConfig, upstream: dict, cache_root: Path, static: Path | None = None,
+                     texture_size: str = "1k", lighting: Path | None = None, variants: bool = True,
+                     say=print) -> Path:
+        """The viewer's static site for this capture's trained field: built into `static`, or
+        into `cache_root/KEY` (KEY: a hash of the upstream outputs, the options and the page's
+        own files) and reused while that is complete. Returns the site's folder."""
+        import hashlib
+        import os
+        import shutil
+
+        import torch
+        from . import export as ex
+        from . import viewer_site
+        from .timeline import builtin_timeline, load_timeline
+        from ..radiance.data import LightTable
+        try:
+            size = ex.texture_size(texture_size)
+        except ValueError as exc:
+            raise UsageError(f"--texture-size {exc}") from None
+        timeline = None
+        if lighting is not None:
+            timeline = load_timeline(lighting, capture)  # checked before anything heavy is loaded
+        for name in ("nerf", "mesh"):
+            view = upstream.get(name)
+            if view is None or not view.available:
+                raise UsageError(f"pipeline view needs the trained field: the {name} stage has no output "
+                                 f"({getattr(view, 'reason', '') or 'never run'})")
+        h = hashlib.sha256()
+        parts = {"format": 1, "size": size, "variants": bool(variants),
+                 "upstream": {k: str(v.dir) for k, v in sorted(upstream.items()) if v.available},
+                 "lighting": hashlib.sha256(Path(lighting).read_bytes()).hexdigest() if lighting else None}
+        h.update(json.dumps(parts, sort_keys=True).encode())
+        page = viewer_site.page_dir()
+        for name in viewer_site.PAGE_FILES:
+            h.update((page / name).read_bytes())
+        key = h.hexdigest()[:16]
+        folder = Path(static) if static is not None else Path(cache_root) / key
+        done = folder / "viewer.json"
+        if static is None and done.is_file():
+            say(f"view: the site for these outputs is built ({folder})")
+            return folder
+        model, extra, caster, cams_doc = self._load(capture, upstream, "cpu")
+        torch.set_num_threads(max(1, config.neural_threads if config.neural_threads > 0 else (os.cpu_count() or 1)))
+        if timeline is None and capture.lights:
+            timeline = builtin_timeline(capture, centre=(caster.bbox_min + caster.bbox_max) / 2)
+        cameras = [dict(v, id=k) for k, v in cams_doc["cameras"].items() if v.get("registered", True)]
+        lights = LightTable.from_capture(capture) if capture.lights else None
+        asset = ex.make_asset(model, extra, caster, lights, cameras, size, variants, capture.manifest.name,
+                              capture.manifest.length_unit, say)
+        target = folder if static is not None else folder.with_name(folder.name + ".tmp")
+        if static is None:
+            shutil.rmtree(target, ignore_errors=True)
+        viewer_site.build_site(target, asset, capture.manifest.name, timeline)
+        if static is None:
+            shutil.rmtree(folder, ignore_errors=True)
+            target.rename(folder)
+        say(f"view: wrote the site to {folder} ({sum(p.stat().st_size for p in folder.rglob('*') if p.is_file()) / 1e6:.1f} MB)")
+        return folder
+
+
+    def score_viewer(self, capture, config: RenderConfig, upstream: dict, site: Path, fps_size=(1280, 720),
+                     say=print) -> dict:
+        """Faithfulness of the viewer: the page's own WebGL renders (headless Chromium) of every
+        test camera under every test pattern, the Python render of the same exported textures
+        (`export.render_asset`) and the full field, each scored against the captured test shots
+        over the garment mask as the render stage scores the student (sRGB, pooled MSE); with
+        the student's figure from the render stage's output, and the page's frame rate at
+        `fps_size`. Writes `site/faithfulness.json`."""
+        import cv2
+
+        from . import export as ex
+        from .browser import BrowserPage
+        from ..radiance.data import LightTable, pattern_matrix
+        from ..radiance.metrics import mse, psnr, ssim, to_display
+        from ..radiance.train import TrainSettings, render_view
+        model, extra, caster, cams_doc = self._load(capture, upstream, "cpu")
+        asset = ex.read_glb(Path(site) / "garment.glb")
+        ids = [light["id"] for light in asset.lights]
+        table = LightTable.from_capture(capture, ids)
+        index = json.loads(upstream["ingest"].artifact("index").read_text())
+        settings = TrainSettings(samples=extra["samples"], mesh_guided=extra["mesh_guided"],
+                                 uniform_samples=extra["uniform_samples"])
+        test_patterns = set(capture.manifest.split.test_patterns)
+        gt_dir = capture.manifest.ground_truth
+        acc = {k: [0.0, 0] for k in ("page", "asset", "full", "page_vs_asset")}
+        views = []
+        with BrowserPage(site, 64, 64) as page:
+            for cam_id in capture.manifest.split.test_cameras:
+                entry = index["cameras"].get(cam_id)
+                cam = cams_doc["cameras"].get(cam_id)
+                if entry is None or cam is None or not cam.get("registered", True):
+                    continue
+                arr = np.load(upstream["ingest"].dir / entry["array"], mmap_mode="r")
+                gt_mask = capture.root / gt_dir / "views" / cam_id / "mask.png" if gt_dir else None
+                mask_path = gt_mask if gt_mask is not None and gt_mask.is_file() else upstream["ingest"].dir / entry["mask"]
+                mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 127
+                for sh in entry["shots"]:
+                    if sh["pattern"] not in test_patterns:
+                        continue
+                    W = pattern_matrix(capture, [sh["pattern"]], ids)[0]
+                    gt = to_display(np.asarray(arr[sh["index"]]).astype(np.float32) / 65535.0)
+                    full = to_display(render_view(model, cam, caster, table, W[None], settings, extra["half_width"],
+                                                  extra["shadow_offset"], extra["bbox_margin"])[0])
+                    ref = to_display(ex.render_asset(asset, cam, W, extra["shadow_offset"]))
+                    weights = {lid: W[k].tolist() for k, lid in enumerate(ids) if W[k].max() > 0}
+                    img = to_display(page.render(cam_id, weights, cam["width"], cam["height"]))
+                    for key, a, b in (("page", img, gt), ("asset", ref, gt), ("full", full, gt), ("page_vs_asset", img, ref)):
+                        e = mse(a, b, mask)
+                        acc[key][0] += e[0]
+                        acc[key][1] += e[1]
+                    views.append({"camera": cam_id, "pattern": sh["pattern"], "page_psnr": psnr(img, gt, mask),
+                                  "page_ssim": ssim(img, gt, mask), "asset_psnr": psnr(ref, gt, mask),
+                                  "full_psnr": psnr(full, gt, mask)})
+                    say(f"view: {cam_id} {sh['pattern']}: page {views[-1]['page_psnr']:.2f} dB, textures "
+                        f"{views[-1]['asset_psnr']:.2f} dB, full field {views[-1]['full_psnr']:.2f} dB")
+            page.resize(*fps_size)
+            page.call("window.viewer.setCamera('orbit'); window.viewer.setTime(0)")
+            fps = page.frame_rate(5.0)
+            errors = page.errors
+        out = {"views": views, "fps": fps, "fps_size": list(fps_size), "console_errors": errors,
+               "notes": "sRGB renders against the capture's test shots over the garment mask (ground truth's where "
+                        "the capture has it, else ingest's), pooled MSE over every test camera × test pattern; "
+                        "page: the viewer's three.js renderer in headless Chromium (software WebGL here)"}
+        if acc["page"][1]:
+            out.update({f"{k}_psnr": float(-10 * np.log10(max(v[0] / v[1], 1e-12))) for k, v in acc.items()})
+            own = upstream.get("render")
+            if own is not None and own.available:
+                out["student_psnr"] = own.metrics.get("render.student_psnr")
+                if out["student_psnr"] is not None:
+                    out["page_gap_to_student_db"] = float(out["student_psnr"] - out["page_psnr"])
+        (Path(site) / "faithfulness.json").write_text(json.dumps(out, indent=1))
+        return out
+
+
 class FrameWriter:
     """OUT.mp4 → an MPEG-4 video (OpenCV 'mp4v'), falling back to numbered PNG frames in a folder
     named OUT (without .mp4) if the codec cannot be opened; any other OUT → a folder of frames

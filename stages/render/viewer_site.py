@@ -1,0 +1,77 @@
+"""The browser viewer as a static site: the page's own files (stages/render/viewer/), the exported
+garment (`garment.glb`) and `viewer.json`, which tells the page what the glTF file cannot: the
+capture's cameras with their exact intrinsics, the lighting timeline, the material regions
+and swaps, and where the garment is.
+
+The page works from any static web server; `pipeline view` serves it on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .export import Asset, write_glb
+
+PAGE_FILES = ("index.html", "viewer.js", "viewer.css", "vendor/three.bundle.min.js", "vendor/three.LICENSE.txt")
+Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""The stage's z-up frame into the page's y-up world: (x, y, z) → (x, z, −y)."""
+
+
+def page_dir() -> Path:
+    return Path(str(resources.files("stages.render") / "viewer"))
+
+
+def camera_entry(cam: dict) -> dict:
+    """A capture camera for the page: intrinsics and its three.js world matrix (column-major)."""
+    R = np.asarray(cam["R"], np.float64)
+    centre = -R.T @ np.asarray(cam["t"], np.float64)
+    m = np.eye(4)
+    m[:3, :3] = Y_UP @ R.T @ np.diag([1.0, -1.0, -1.0])
+    m[:3, 3] = Y_UP @ centre
+    return {"id": cam["id"], "width": int(cam["width"]), "height": int(cam["height"]),
+            "fx": float(cam["fx"]), "fy": float(cam["fy"]), "cx": float(cam["cx"]), "cy": float(cam["cy"]),
+            "matrixWorld": [float(v) for v in m.T.reshape(-1)]}
+
+
+def timeline_entry(timeline) -> dict | None:
+    """A `Timeline`'s tracks, filled in (positions in the stage frame, where the light nodes are)."""
+    if timeline is None:
+        return None
+    return {"name": timeline.source, "duration": float(timeline.duration), "fps": float(timeline.fps),
+            "tracks": [{"light": tr.light_id, "point": bool(tr.is_point), "interpolation": tr.interpolation,
+                        "times": [float(v) for v in tr.times], "intensity": [float(v) for v in tr.intensity],
+                        "colour": np.asarray(tr.colour, float).round(6).tolist(),
+                        "position": np.asarray(tr.position, float).round(6).tolist()} for tr in timeline.tracks]}
+
+
+def build_site(folder: Path, asset: Asset, title: str, timeline=None) -> dict:
+    """Write the page, `garment.glb` and `viewer.json` into `folder` (created; a file of the same
+    name is replaced). Returns the config written."""
+    folder = Path(folder)
+    (folder / "vendor").mkdir(parents=True, exist_ok=True)
+    src = page_dir()
+    for name in PAGE_FILES:
+        shutil.copyfile(src / name, folder / name)
+    written = write_glb(folder / "garment.glb", asset)
+    pts = asset.mesh.positions @ Y_UP.T
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2.0
+    radius = float(max(np.linalg.norm(hi - lo) / 2.0, 1e-6))
+    point = [l for l in asset.lights if l["type"] == "point"]
+    spot = (Y_UP @ np.asarray(point[0]["position"], float)) if point else centre + np.array([0.0, radius, 2.0 * radius])
+    n_regions = len(asset.regions)
+    config = {"title": title, "asset": "garment.glb",
+              "centre": [float(v) for v in centre], "radius": radius,
+              "lights": [{"id": str(l["id"]), "type": l["type"]} for l in asset.lights],
+              "cameras": [camera_entry(c) for c in asset.cameras],
+              "timeline": timeline_entry(timeline),
+              "regions": [{"name": str(name), "primitive": k} for k, (name, _) in enumerate(asset.regions)],
+              "variants": [{"name": str(name), "material": n_regions + k} for k, (name, _) in enumerate(asset.variants)],
+              "spot": {"position": [float(v) for v in spot]},
+              "export": {k: v for k, v in asset.meta.items() if k != "seconds"}, "bytes": written["bytes"]}
+    (folder / "viewer.json").write_text(json.dumps(config, indent=1))
+    return config
