@@ -61,8 +61,20 @@ def build_site(folder: Path, asset: Asset, title: str, timeline=None) -> dict:
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     centre = (lo + hi) / 2.0
     radius = float(max(np.linalg.norm(hi - lo) / 2.0, 1e-6))
+    # The spot starts between the first camera and the garment, up and to the side, where its
+    # handle is in view; its intensity gives the garment the irradiance the first point light gives.
+    if asset.cameras:
+        R = np.asarray(asset.cameras[0]["R"], float)
+        towards = Y_UP @ (-R.T @ np.asarray(asset.cameras[0]["t"], float)) - centre
+        towards /= max(np.linalg.norm(towards), 1e-12)
+    else:
+        towards = np.array([0.0, 0.0, 1.0])
+    side = np.cross([0.0, 1.0, 0.0], towards)
+    side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    spot = centre + radius * (1.2 * towards + 0.2 * np.array([0.0, 1.0, 0.0]) + 0.3 * side)
     point = [l for l in asset.lights if l["type"] == "point"]
-    spot = (Y_UP @ np.asarray(point[0]["position"], float)) if point else centre + np.array([0.0, radius, 2.0 * radius])
+    ref = np.linalg.norm(Y_UP @ np.asarray(point[0]["position"], float) - centre) if point else np.linalg.norm(spot - centre)
+    spot_scale = float((np.linalg.norm(spot - centre) / max(ref, 1e-9)) ** 2)
     n_regions = len(asset.regions)
     config = {"title": title, "asset": "garment.glb",
               "centre": [float(v) for v in centre], "radius": radius,
@@ -71,7 +83,7 @@ def build_site(folder: Path, asset: Asset, title: str, timeline=None) -> dict:
               "timeline": timeline_entry(timeline),
               "regions": [{"name": str(name), "primitive": k} for k, (name, _) in enumerate(asset.regions)],
               "variants": [{"name": str(name), "material": n_regions + k} for k, (name, _) in enumerate(asset.variants)],
-              "spot": {"position": [float(v) for v in spot]},
+              "spot": {"position": [float(v) for v in spot], "intensity_scale": spot_scale},
               "export": {k: v for k, v in asset.meta.items() if k != "seconds"}, "bytes": written["bytes"]}
     (folder / "viewer.json").write_text(json.dumps(config, indent=1))
     return config

@@ -381,3 +381,24 @@ def test_material_swap_and_the_spot(page, tiny_site):
     page.call("window.viewer.setSpot({on: false})")
     assert page.frame_rate(1.0) > 0
     assert page.errors == []
+
+
+def test_the_page_opens_in_firefox(tiny_site, tmp_path):
+    """Firefox ESR (the system's, driven over WebDriver BiDi by puppeteer-core) under Xvfb with
+    Mesa's software GL: the page loads with no console errors and draws the garment."""
+    missing = [n for n in ("node", "firefox-esr", "xvfb-run") if shutil.which(n) is None]
+    if missing or not (JS_TOOLS / "node_modules" / "puppeteer-core").is_dir():
+        pytest.fail(f"missing {', '.join(missing) or 'puppeteer-core'}: apt-get install firefox-esr xvfb xauth "
+                    f"libgl1-mesa-dri and `npm ci --prefix {JS_TOOLS}`")
+    shot = tmp_path / "firefox.png"
+    with SiteServer(tiny_site, port=0) as server:
+        out = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1024x768x24", "node", str(JS_TOOLS / "firefox_page.mjs"),
+                              server.url, str(shot)], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout)
+    assert result["ok"] == "ok" and result["errors"] == [], result
+    assert result["version"].startswith("firefox")
+    img = cv2.imread(str(shot), cv2.IMREAD_COLOR)
+    w = result["stats"]["width"]
+    garment = img[:, : int(w * 0.6)]  # left of the control panel
+    assert (garment.max(axis=2) > 10).mean() > 0.05 and garment.std() > 5

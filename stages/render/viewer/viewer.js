@@ -64,7 +64,8 @@ async function main() {
 
   // The spot: a point light of the first stage light's strength, dragged on a sphere around the garment.
   const first = lights.get(ids[0]);
-  const spot = new THREE.PointLight(0xffffff, first ? first.base.intensity : 1, 0, 2);
+  const spotBase = (first ? first.base.intensity : 1) * (config.spot.intensity_scale ?? 1);
+  const spot = new THREE.PointLight(0xffffff, spotBase, 0, 2);
   spot.castShadow = true;
   spot.shadow.mapSize.set(512, 512);
   spot.shadow.camera.near = radius * 0.02;
@@ -73,7 +74,7 @@ async function main() {
   spot.position.set(...config.spot.position);
   spot.visible = false;
   scene.add(spot);
-  const handle = new THREE.Mesh(new THREE.SphereGeometry(radius * 0.04, 16, 12),
+  const handle = new THREE.Mesh(new THREE.SphereGeometry(radius * 0.02, 16, 12),
                                 new THREE.MeshBasicMaterial({ color: 0xffd000 }));
   handle.visible = false;
   scene.add(handle);
@@ -233,7 +234,7 @@ async function main() {
   $("all-off").addEventListener("click", () => { for (const id of ids) lights.get(id).state.on = false; applyLights(); refreshLightControls(); });
   $("shadows").addEventListener("change", (e) => { shadows = e.target.checked; applyLights(); });
   $("spot-on").addEventListener("change", (e) => { spot.visible = e.target.checked; applyLights(); });
-  $("spot-intensity").addEventListener("input", (e) => { spot.intensity = (first ? first.base.intensity : 1) * Number(e.target.value); });
+  $("spot-intensity").addEventListener("input", (e) => { spot.intensity = spotBase * Number(e.target.value); });
   $("spot-colour").addEventListener("input", (e) => { spot.color.set(e.target.value); });
 
   // Dragging the spot: the pointer's ray meets a sphere around the garment through the spot.
@@ -326,7 +327,7 @@ async function main() {
     setSpot({ on = true, position = null, intensity = 1, colour = [1, 1, 1] } = {}) {
       spot.visible = on;
       if (position) spot.position.set(...position);
-      spot.intensity = (first ? first.base.intensity : 1) * intensity;
+      spot.intensity = spotBase * intensity;
       spot.color.setRGB(...colour, THREE.LinearSRGBColorSpace);
       $("spot-on").checked = on;
       applyLights();
