@@ -37,6 +37,9 @@ class BrowserPage:
 
         from pipeline.serve import SiteServer
 
+        if not (Path(site) / "index.html").is_file() or not (Path(site) / "viewer.json").is_file():
+            raise UsageError(f"{site}: not a viewer site (no index.html and viewer.json); build one with "
+                             f"`pipeline view CAPTURE --static DIR`")
         self.server = SiteServer(Path(site), port=0).start()
         self._pw = sync_playwright().start()
         try:
