@@ -387,11 +387,12 @@ def config_command(state: AppState, preset, config_file, overrides) -> None:
     if overrides:
         layers.append(("--set", parse_set_overrides(list(overrides))))
     resolved = resolve_config(registry.section_classes(), layers)
+    click.echo("# [runtime]: not in the cache key; docs/stages/")
     for section, cls in registry.section_classes().items():
         click.echo(f"{section}:")
         for name, type_name, _default, affects, doc in describe_fields(cls):
             value = getattr(resolved[section], name)
-            tag = "" if affects else "  [runtime: not in cache key]"
+            tag = "" if affects else "  [runtime]"
             click.echo(f"  {name}: {json.dumps(value, default=str)}    # {type_name}. {doc}{tag}")
 
 

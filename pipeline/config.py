@@ -17,6 +17,7 @@ import dataclasses
 import inspect
 import math
 import textwrap
+import typing
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -47,11 +48,11 @@ class RunConfig:
     """Settings of the runner itself; none of them changes any stage's output."""
 
     threads: int = runtime_option(0)
-    """CPU threads for numeric libraries inside a stage; 0 uses every core."""
+    """Threads; 0: all cores"""
     progress: bool = runtime_option(True)
-    """Show progress bars (only ever on an interactive terminal)."""
+    """Progress bars (terminal)"""
     log_level: Literal["debug", "info", "warning"] = runtime_option("info")
-    """Level of messages written to the stage log files."""
+    """Stage log level"""
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,46 @@ def _type_name(annotation: Any) -> str:
     return annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
 
 
+def _number(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _compact_type(annotation: Any) -> str:
+    """`Annotated[float, Field(ge=0.0, lt=90.0)]` → `float in [0, 90)`; `Literal['a', 'b']` → `one of a|b`."""
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        base = _compact_type(args[0])
+        bounds = {}
+        for extra in args[1:]:
+            for item in getattr(extra, "metadata", [extra]):
+                for name in ("ge", "gt", "le", "lt"):
+                    if getattr(item, name, None) is not None:
+                        bounds[name] = getattr(item, name)
+        low = ("[", bounds["ge"]) if "ge" in bounds else ("(", bounds["gt"]) if "gt" in bounds else None
+        high = ("]", bounds["le"]) if "le" in bounds else (")", bounds["lt"]) if "lt" in bounds else None
+        if low and high:
+            return f"{base} in {low[0]}{_number(low[1])}, {_number(high[1])}{high[0]}"
+        if low:
+            return f"{base} {'≥' if low[0] == '[' else '>'} {_number(low[1])}"
+        if high:
+            return f"{base} {'≤' if high[0] == ']' else '<'} {_number(high[1])}"
+        return base
+    if origin is Literal:
+        return "one of " + "|".join(str(a) for a in args)
+    if origin in (tuple, list) and args:
+        return f"list of {_compact_type(args[0])}"
+    return _type_name(annotation)
+
+
+def _compact_types(cls: type) -> dict[str, str]:
+    try:
+        hints = typing.get_type_hints(cls, include_extras=True)
+    except Exception:  # an annotation that does not resolve: show it as written
+        hints = {}
+    return {f.name: _compact_type(hints[f.name]) if f.name in hints else _type_name(f.type)
+            for f in dataclasses.fields(cls)}
+
+
 @dataclass(frozen=True)
 class ResolvedConfig:
     """One validated config instance per section (`run` and each stage)."""
@@ -125,8 +166,10 @@ class ResolvedConfig:
 
 
 def describe_fields(cls: type) -> list[tuple[str, str, Any, bool, str]]:
-    """(name, type, default, affects output, doc) for every field of a config class."""
+    """(name, type, default, affects output, doc) for every field of a config class; the type is
+    compact (`float ≥ 0`, `int in [1, 4]`, `one of auto|dark|lit`)."""
     docs = field_docs(cls)
+    types = _compact_types(cls)
     rows = []
     for f in dataclasses.fields(cls):
         if f.default is not dataclasses.MISSING:
@@ -135,7 +178,7 @@ def describe_fields(cls: type) -> list[tuple[str, str, Any, bool, str]]:
             default = f.default_factory()
         else:
             default = None
-        rows.append((f.name, _type_name(f.type), _jsonable(default), affects_output(f), docs.get(f.name, "")))
+        rows.append((f.name, types[f.name], _jsonable(default), affects_output(f), docs.get(f.name, "")))
     return rows
 
 

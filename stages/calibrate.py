@@ -84,56 +84,41 @@ class CalibrateConfig:
     """Settings of the calibrate stage."""
 
     distortion_model: Literal["auto", "k1k2", "k1k2p1p2", "k1k2p1p2k3"] = option("auto")
-    """Lens distortion coefficients to fit (the others held at 0): radial k1 k2, tangential p1 p2,
-    radial k3. `auto` fits each: k1k2p1p2 unless its fit folds back or its held-out corner error
-    (photos left out in turn) exceeds the best model's by `model_tolerance`; then the best."""
+    """Lens model; auto: by held-out error"""
     model_tolerance: Annotated[float, Field(ge=0.0, le=1.0)] = option(0.25)
-    """`auto`: how much larger (fraction) k1k2p1p2's held-out corner error may be than the best
-    model's before another model replaces it; lower it to follow the held-out error more."""
+    """auto: k1k2p1p2's error slack"""
     min_corners: Annotated[int, Field(ge=4)] = option(8)
-    """A board photo with fewer detected ChArUco corners than this is rejected."""
+    """Min corners per photo"""
     min_views: Annotated[int, Field(ge=2)] = option(3)
-    """Fewest usable board photos per camera (per group for shared intrinsics) to calibrate it."""
+    """Min photos per camera"""
     outlier_factor: Annotated[float, Field(gt=1.0)] = option(3.0)
-    """After a fit, a photo whose median corner error exceeds this many times the typical (median)
-    one of its camera's photos (and `outlier_min_px`) is rejected, and the camera refitted."""
+    """Photo outlier: x median"""
     outlier_min_px: Annotated[float, Field(ge=0.0)] = option(0.5)
-    """A photo is never rejected as an outlier for a median corner error below this (pixels)."""
+    """Photo outlier floor, px"""
     corner_outlier_factor: Annotated[float, Field(gt=1.0)] = option(6.0)
-    """A single corner whose reprojection error exceeds this many times the median of all corners
-    (and `corner_outlier_min_px`) is dropped from its photo (glare, an occluding edge), and the
-    camera refitted. For Gaussian corner noise, 6x the median is 7 sigma: no good corner goes."""
+    """Corner outlier: x median"""
     corner_outlier_min_px: Annotated[float, Field(ge=0.0)] = option(0.1)
-    """A corner is never dropped for a reprojection error below this (pixels)."""
+    """Corner outlier floor, px"""
     max_tilt_deg: Annotated[float, Field(gt=0.0, lt=90.0)] = option(80.0)
-    """Board photos seen more edge-on than this (angle between the board normal and the line of
-    sight) are rejected: their corners are foreshortened into near-lines."""
+    """Max board tilt, deg"""
     min_tilt_deg: Annotated[float, Field(ge=0.0, lt=90.0)] = option(10.0)
-    """At least two usable photos must show the board tilted this much (fitted pose): photos that
-    all face the camera leave the focal length undetermined (a far board and a long lens look alike)."""
+    """Tilt two photos need, deg"""
     max_rms_px: Annotated[float, Field(gt=0.0)] = option(2.0)
-    """Refuse a calibration whose final reprojection RMS is above this (pixels)."""
+    """Max final RMS, px"""
     warn_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.02)
-    """Warn when the photos leave the focal length uncertain by more than this fraction (OpenCV's
-    standard deviation estimate); the result is kept, its uncertainty written beside it."""
+    """Warn above this focal SD"""
     max_focal_sd_rel: Annotated[float, Field(gt=0.0)] = option(0.15)
-    """Refuse a calibration whose focal length is uncertain by more than this fraction: the
-    photos do not determine it (nearly all face the camera, or too few corners)."""
+    """Max focal SD"""
     refine_corners: bool = option(True)
-    """Refine the detector's corners on the linear luminance (cv2.cornerSubPix); off keeps the
-    detector's own refinement on the 8-bit image (measured: reprojection RMS 3x, focal error 2x
-    worse on the synthetic captures)."""
+    """Refine on linear light"""
     refine_blur_px: Annotated[float, Field(ge=0.0, le=5.0)] = option(1.0)
-    """Gaussian sigma (pixels) applied before corner refinement; it removes cornerSubPix's bias on
-    sharp, pixel-aliased edges (measured: corner RMS 0.056 → 0.037 px on clean renders)."""
+    """Blur sigma, px"""
     refine_window_frac: Annotated[float, Field(gt=0.0, le=1.0)] = option(0.5)
-    """Half-width of each corner's refinement window as a fraction of its distance to the nearest
-    marker corner, so that the window sees the chessboard corner and not the marker."""
+    """Window x marker distance"""
     adjacent_markers: Annotated[int, Field(ge=1, le=2)] = option(1)
-    """Markers next to a ChArUco corner that must be detected for the corner to count (OpenCV
-    minMarkers). 1 keeps the corners at the edge of a partly visible board."""
+    """Markers a corner needs"""
     try_refine_markers: bool = option(True)
-    """Look again for markers the first pass missed, where the board layout predicts them."""
+    """Retry missed markers"""
 
 
 @dataclass

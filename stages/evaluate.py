@@ -34,50 +34,47 @@ OPTIONAL_UPSTREAM = ("render",)
 @dataclass(frozen=True)
 class EvaluateConfig:
     mesh_views: int = option(4)
-    """Viewpoints (azimuths around the garment) of the mesh error heat-map."""
+    """Heat-map views"""
     mesh_image_size: int = option(320)
-    """Side in pixels of each heat-map rendering."""
+    """Heat-map size, px"""
     mesh_heatmap_max_rel: float = option(0.01)
-    """Half the top of the heat-map colour scale, as a fraction of the diagonal (the scale runs to twice
-    this: 2 % by default, twice the F-score threshold)."""
+    """Scale x diagonal"""
     normal_views: int = option(4)
-    """Views shown in the normal error-map grids (evenly spread over the cameras)."""
+    """Normal-map views"""
     render_test_views: bool = option(True)
-    """Re-render the test cameras with the trained field under every pattern they were shot with (PSNR/SSIM
-    per view × light and the image grid); False: only the nerf stage's own per-view numbers."""
+    """Re-render test views"""
     grid_images: int = option(6)
-    """Rows of the ground truth | render | error grid (held-out static patterns first, then frames of the
-    dynamic sequence, then the other patterns)."""
+    """Grid rows"""
     calibrate_reproj_rms_px_max: float = runtime_option(0.3)
-    """Target: reprojection RMS of the calibration (px, worst camera) at most this."""
+    """Max RMS, px"""
     calibrate_focal_rel_err_max: float = runtime_option(0.002)
-    """Target: relative focal-length error (worst camera) at most this."""
+    """Max focal error"""
     sfm_all_registered: bool = runtime_option(True)
-    """Target: every camera registered (sfm.registered equals sfm.images)."""
+    """All cameras registered"""
     sfm_rot_err_deg_median_max: float = runtime_option(0.1)
-    """Target: median rotation error after Sim3 alignment (degrees) at most this."""
+    """Max rotation error, deg"""
     sfm_center_err_rel_median_max: float = runtime_option(0.002)
-    """Target: median camera-centre error (fraction of the diagonal) at most this."""
+    """Max centre error"""
     mesh_chamfer_rel_max: float = runtime_option(0.005)
-    """Target: Chamfer distance (fraction of the diagonal) at most this."""
+    """Max Chamfer"""
     mesh_fscore_min: float = runtime_option(0.9)
-    """Target: F-score at 1 % of the diagonal at least this."""
+    """Min F-score"""
     normals_mae_deg_max: float = runtime_option(6.0)
-    """Target: mean angular error of the fused normals over the garment (degrees) at most this."""
+    """Max normal error, deg"""
     normals_material_mae_deg_max: float = runtime_option(3.0)
-    """Target: fused-normal mean angular error on each material of `normals_target_materials` at most this."""
+    """Max per-material error"""
     normals_target_materials: tuple[str, ...] = runtime_option(("cotton", "denim"))
-    """Materials held to `normals_material_mae_deg_max`."""
+    """Materials held to it"""
     nerf_psnr_min: float = runtime_option(30.0)
-    """Target: PSNR (dB, sRGB) of novel views under novel lights at least this."""
+    """Min PSNR, dB"""
     nerf_ssim_min: float = runtime_option(0.95)
-    """Target: SSIM of novel views under novel lights at least this."""
+    """Min SSIM"""
     nerf_relight_psnr_min: float = runtime_option(28.0)
-    """Target: PSNR (dB) of the dynamic-lighting sequence at least this."""
+    """Min relight PSNR, dB"""
     render_fps_min: float = runtime_option(24.0)
-    """Target: frames per second of the real-time path at least this."""
+    """Min FPS"""
     render_student_psnr_gap_db_max: float = runtime_option(1.5)
-    """Target: PSNR gap (dB) of the distilled student to the full model at most this."""
+    """Max student gap, dB"""
 
 
 def metric_targets(cfg: EvaluateConfig) -> list[dict]:

@@ -39,24 +39,19 @@ ARRAY_SCALE = 65535.0
 @dataclass(frozen=True)
 class IngestConfig:
     mask_threshold: float = option(0.005)
-    """Estimated masks: a pixel is garment where its brightest shot exceeds this fraction of the
-    bright garment level (99.5th percentile of the per-pixel maximum), and the dark stage's noise
-    floor (median + 10 sigma of the darkest quarter of pixels)."""
+    """Mask level x bright garment"""
     mask_min_component: float = option(0.02)
-    """Estimated masks: drop connected parts smaller than this fraction of the largest."""
+    """Mask: min part x largest"""
     mask_max_hole: float = option(0.001)
-    """Estimated masks: fill holes smaller than this fraction of the image."""
+    """Mask: max hole x image"""
     saturation_level: float = option(0.995)
-    """Linear value from which a sample counts as clipped."""
+    """Linear clip level"""
     background: Literal["auto", "dark", "lit"] = option("auto")
-    """What is behind the garment: `dark` (a light stage: masks are estimated), `lit` (a backdrop,
-    a room, a building: no masks are estimated) or `auto` (measured per camera)."""
+    """auto: per camera"""
     dark_background_max: Annotated[float, Field(gt=0.0, lt=1.0)] = option(0.05)
-    """`auto`: a camera sees a dark stage when the median of its image border, in its brightest
-    shot, is at most this fraction of the bright level; raise it for a dimly lit backdrop."""
+    """auto: dark border max x bright"""
     background_border: Annotated[float, Field(gt=0.0, le=0.25)] = option(0.04)
-    """Width of the border band measured for the background, as a fraction of the image's
-    shorter side."""
+    """Border band x shorter side"""
 
 
 def _ground_truth_masks(capture) -> dict[str, str]:

@@ -43,116 +43,73 @@ from .imaging import luminance
 @dataclass(frozen=True)
 class MeshConfig:
     depth_scale: float = option(0.35)
-    """Depth-map resolution as a fraction of the image size (the images are resized to it).
-    Finer is not always better: on `small` (64 depths, voxel_rel 0.003) 0.35 gave chamfer_rel
-    0.0030 and F-score 0.959, 0.5 gave 0.0038 and 0.936 (the fixed ZNCC window then covers
-    less of the plain fabric and the sequinned hem, and recall drops)."""
+    """Depth-map size x image"""
     num_depths: int = option(32)
-    """Depth hypotheses per pixel, spread evenly over the search range behind the hull."""
+    """Depths; more: finer, slower"""
     depth_range_rel: float = option(0.12)
-    """Depth searched behind the visual hull's front surface, as a fraction of the hull's
-    bounding-box diagonal (deep enough for fold valleys)."""
+    """Depth behind hull x diagonal"""
     num_sources: int = option(4)
-    """Neighbouring views matched against each reference view."""
+    """Views matched per view"""
     top_k: int = option(2)
-    """Matching cost of a hypothesis: mean over its best `top_k` sources (occlusion-robust)."""
+    """Best sources averaged"""
     window: int = option(7)
-    """Side of the ZNCC window in depth-map pixels (odd)."""
+    """ZNCC window, px (odd)"""
     match_median: bool = option(True)
-    """Match on the per-pixel median over every training lighting pattern shot by all cameras: it
-    suppresses glints, which move between views (the sequinned hem fails to match without it)."""
+    """Match median over lights"""
     patterns: int = option(0)
-    """Also match on this many single lighting patterns (the best-lit ones shared by every
-    camera) as extra channels: diffuse shading is the same from every view."""
+    """Extra one-light channels"""
     dark_rel: float = option(0.13)
-    """Leave unmatched the pixels darker than this fraction of the view's median garment level
-    (in the matching image, the square root of luminance: 0.13 is 1.7 % in linear light). The
-    inside of a neckline seen from above is that dark: it matched the opening's rim at every
-    depth, all neighbours agreed, and the TSDF closed the neckline with a lid (on `small`: 3.8 %
-    of the denim's pixels, half of its normal error). Other views fill such pixels, or the
-    hole closing does (`max_hole_rel`)."""
+    """Skip darker x garment median"""
     hull_fill: bool = option(True)
-    """Where a view's garment pixels see no fused surface at all, fuse the visual hull's front
-    surface there, on the hull's side walls only (`mvs.hull_side_fill`), and mesh again. On
-    `small` the sequinned hem (dark, glinting, cut by the image border) matched so rarely that
-    the mesh missed about half of it: 53-59 % of the test views' sequin pixels had no mesh.
-    The hull stands in front of the cloth (dilated silhouettes, voxel steps), so each view's fill
-    is moved back by the median lead of the hull's side walls over the fused surface where both
-    are seen (mesh v5; on `small` Chamfer 0.23 → 0.21 %, F-score 0.992 → 0.997, the sequins'
-    median depth error in the test views 6.6-8.6 → 4.3-6.1 mm)."""
+    """Hull walls fill unseen parts"""
     refine_scale: float = option(1.0)
-    """Resolution of a second, narrow sweep around the first mesh (fraction of the image size;
-    0 turns it off). The first sweep's pixels (0.35 of the image: 7 mm on `small`) alias the
-    sequinned hem's 7 mm disc period, and the hem, matched in under half its pixels, came out
-    4-6 mm in front of the cloth; at full resolution, searched only near the first mesh (where a
-    wrong match can be at most the search range off), most of it matches. On `small` (mesh v6
-    against v5): median depth error over the test views 2.04 → 1.16 mm (sequins 5.10 → 2.40 mm),
-    Chamfer 0.21 → 0.17 %, fused normals 3.42° → 3.40°, the field 29.46 → 29.90 dB and SSIM
-    0.901 → 0.915 (seed 1: 29.76 → 29.95 dB, 0.904 → 0.914); the stage takes 78 s instead of 20."""
+    """Refine sweep x image; 0 off"""
     refine_ahead_rel: float = option(0.0027)
-    """Depth searched in front of the first mesh by the refinement sweep, as a fraction of the
-    visual hull's bounding-box diagonal (6 mm on `small`)."""
+    """Depth ahead x diagonal"""
     refine_behind_rel: float = option(0.0135)
-    """Depth searched behind the first mesh (30 mm on `small`): where the hull fill stands in, the
-    first mesh is far in front of the cloth (the hem's 10th percentile of error, per view: 13 to
-    45 mm in front)."""
+    """Depth behind x diagonal"""
     refine_depths: int = option(37)
-    """Depth hypotheses of the refinement sweep (1 mm apart on `small`)."""
+    """Refine: depths"""
     refine_window: int = option(11)
-    """ZNCC window of the refinement sweep, in its pixels (odd; 11 full-resolution pixels cover
-    about the 7 that the first sweep's window covers at 0.35, plus the margin a sequin needs)."""
+    """ZNCC window, px"""
     refine_max_cost: float = option(0.9)
-    """Largest matching cost kept by the refinement sweep (looser than `max_cost`: a wrong match
-    is bounded by the narrow search range). With 1.0 and one agreeing neighbour the hem matched
-    more (sequins 2.12 mm), but the inside of the collar seen from the upper cameras got a
-    wrong surface (8-9 % of its denim pixels over 30° off in normal)."""
+    """Max cost (0..2)"""
     refine_min_consistent: int = option(2)
-    """Neighbouring refined depth maps that must agree with a refined depth."""
+    """Agreeing maps"""
     refine_consistency_px: float = option(1.7)
-    """Largest reprojection error (refinement pixels) of an agreeing neighbour."""
+    """Agreement, px"""
     refine_voxel_rel: float = option(0.003)
-    """TSDF voxel edge of the refined fusion, as a fraction of the hull's diagonal (7 mm on
-    `small`; the first fusion's 11 mm voxels round the finer depths off)."""
+    """TSDF voxel x diagonal"""
     max_cost: float = option(0.6)
-    """Reject depths whose matching cost (1 - ZNCC, 0..2) is above this."""
+    """Max cost (0..2)"""
     min_consistent: int = option(2)
-    """Keep a depth only where at least this many neighbouring depth maps agree with it."""
+    """Agreeing maps needed"""
     consistency_px: float = option(1.0)
-    """Largest reprojection error (depth-map pixels) of an agreeing neighbour."""
+    """Agreement, px"""
     consistency_depth_rel: float = option(0.005)
-    """Largest relative depth difference of an agreeing neighbour."""
+    """Agreement, rel. depth"""
     hull_resolution: int = option(160)
-    """Voxels along the longest side of the visual hull's grid."""
+    """Hull voxels, long side"""
     mask_dilate_px: int = option(3)
-    """Grow the masks by this many image pixels before carving (absorbs pose and mask error)."""
+    """Mask dilation, px"""
     voxel_rel: float = option(0.005)
-    """TSDF voxel edge as a fraction of the visual hull's bounding-box diagonal."""
+    """TSDF voxel x diagonal"""
     trunc_voxels: float = option(4.0)
-    """TSDF truncation distance in voxels."""
+    """TSDF truncation, voxels"""
     min_component_rel: float = option(0.05)
-    """Drop mesh components whose diagonal is under this fraction of the whole mesh's."""
+    """Drop parts under x mesh"""
     max_hole_rel: float = option(0.3)
-    """Close holes whose perimeter is up to this fraction of the visual hull's bounding-box
-    diagonal (in TSDF voxels: max_hole_rel / voxel_rel edges); a cloth's neckline and hem are far
-    longer and stay open. On `small` (hull diagonal 2.2 m) 0.3 closes the gaps that dark print
-    leaves in the front (denim 3.44° → 2.68°); 0.6 closed the neckline (denim 11.3°)."""
+    """Close holes up to x diagonal"""
     target_faces: int = option(50_000)
-    """Faces of `mesh.ply` after quadric decimation (0 keeps all). The real-time student of the
-    render stage carries a feature texture whose size follows the face count: on `small` the
-    refined mesh's 121 k faces left it 1.66 dB below the full model (target 1.5) where the
-    first mesh's 43 k faces left it 0.56 dB. Decimated to 50 k, that refined mesh (the first
-    draft of the refinement, with looser matching) kept its depth error (1.24 mm median over
-    the test views); with the default refinement the gap is 0.58 dB with a 1500-step field and
-    1.03 dB with the 2500-step one."""
+    """Faces kept; 0: all"""
     preview_faces: int = option(20_000)
-    """Faces of the decimated preview mesh."""
+    """Preview faces"""
     eval_points: int = option(100_000)
-    """Points sampled on each mesh for the ground-truth Chamfer distance and F-score."""
+    """Points for Chamfer, F-score"""
     eval_seed: int = option(0)
-    """Seed of that sampling."""
+    """Sampling seed"""
     device: Literal["auto", "cpu", "cuda"] = runtime_option("auto")
-    """Torch device for stereo: auto uses CUDA when present. Kept out of the cache key: a GPU
-    may change results in the last bits of float precision (not measured: no GPU here)."""
+    """auto: CUDA if any"""
 
 
 class Mesh(Stage):

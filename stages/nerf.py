@@ -76,146 +76,95 @@ def __getattr__(name: str):
 @dataclass(frozen=True)
 class NerfConfig:
     steps: int = option(2500)
-    """Training iterations (each a batch of `batch_rays` rays, every one supervised by all its shots).
-    On `small` with mesh v6 (2 cores): 2500 steps gave 29.91 / 30.09 dB, SSIM 0.925 / 0.922,
-    ST-LPIPS 0.024, relight 33.95 / 33.80 dB for seeds 0 / 1 in 478-487 s; 1500 steps gave
-    29.90 / 29.95 dB, SSIM 0.915 / 0.914 in about 300 s. On mesh v5, 2500 steps lost 1 dB on the
-    sequins (28.67 dB overall); on mesh v6 they hold (22.4-22.7 dB)."""
+    """Training steps; fewer: faster"""
     batch_rays: int = option(4096)
-    """Rays per iteration (in patches of `patch`×`patch` pixels)."""
+    """Rays per step"""
     patch: int = option(4)
-    """Side of the pixel patches a batch is made of (1 = independent rays; no texture term)."""
+    """Patch side, px; 1: rays"""
     samples: int = option(4)
-    """Samples per ray in the shell around the mesh."""
+    """Samples per ray"""
     shell_rel: float = option(0.0005)
-    """Half-width of the sampling shell around the mesh surface, as a fraction of its bounding-box
-    diagonal. The shell starts opaque and the field keeps nearly all the weight on its front
-    sample, so the texture is read that far in front of the surface, where two views of one
-    cloth point disagree by half-width × the angle between them. On `small` (diagonal 1.64 m,
-    2.5 mm pixels): 0.005 (±8 mm) gave 27.35 dB / SSIM 0.774, 0.0005 (±0.8 mm) 28.07 / 0.832;
-    0.00005 was no better than 0.0005 (600 steps: 27.67 against 27.68 dB)."""
+    """Shell half-width x diagonal"""
     mesh_guided: bool = option(True)
-    """Sample near the mesh surface (off: `uniform_samples` over the bounding-box interval; the ablation)."""
+    """Sample near the mesh"""
     uniform_samples: int = option(48)
-    """Samples per ray when `mesh_guided` is off."""
+    """Samples if unguided"""
     encoding: Literal["hash", "frequency"] = option("hash")
-    """Position encoding: multiresolution hash grid or the sinusoidal encoding of the NeRF paper."""
+    """Position encoding"""
     levels: int = option(12)
-    """Hash grid levels."""
+    """Hash levels"""
     features: int = option(2)
-    """Features per hash grid level."""
+    """Features per level"""
     log2_table: int = option(16)
-    """log2 of the hash table size per level. On `small` the garment's surface crosses 456 k
-    cells of the 2.5 mm level and 1.47 M of the finest, so the fine levels share their 2^16 rows
-    7-22 times. 18 (the `quality` preset's) fits the cloth better but the sequins' glints worse
-    (seeds 0 / 1, against 16: 30.06 / 30.19 against 30.17 / 30.37 dB, SSIM 0.935 / 0.931 against
-    0.928 / 0.927, ST-LPIPS 0.022-0.024 against 0.026, relight +0.7 dB, denim 40.1-40.8 against
-    39.4-40.0 dB) and trains in 569 s against 488 s; 17 gave 29.74 dB, SSIM 0.927 (one ray per
-    pixel, against 30.03 / 0.926)."""
+    """log2 hash rows per level"""
     base_resolution: int = option(16)
-    """Coarsest hash grid resolution (cells along each axis of the bounding box)."""
+    """Coarsest hash cells"""
     max_resolution: int = option(1024)
-    """Finest hash grid resolution."""
+    """Finest hash cells"""
     frequencies: int = option(10)
-    """Octaves of the sinusoidal encoding (encoding: frequency)."""
+    """Sinusoid octaves"""
     hidden: int = option(64)
-    """Width of the density and appearance MLPs."""
+    """MLP width"""
     geo_features: int = option(15)
-    """Feature channels the density MLP passes to the heads."""
+    """Density MLP features"""
     material_dim: int = option(8)
-    """Length of each material's latent code m."""
+    """Material code length"""
     sh_degree: int = option(2)
-    """Spherical-harmonics degree of the view-direction basis (0-3)."""
+    """View SH degree (0-3)"""
     use_lighting: bool = option(True)
-    """Use the light labels (off: one colour per ray whatever the pattern; the ablation)."""
+    """Use light labels"""
     curve_points: int = option(0)
-    """Probes of the test PSNR during training, evenly spaced (0: none): the time-to-quality curve
-    in `train_log.json` (`curve`: step, training seconds, test_psnr as the final evaluation renders)."""
+    """Test PSNR probes; 0 none"""
     appearance_codes: bool = option(False)
-    """With `use_lighting` off: learn one appearance code per training pattern, as nerfstudio does
-    per image (the peer baseline in `pipeline bench`); test patterns render with the mean code."""
+    """Per-pattern codes"""
     use_material: bool = option(True)
-    """Use the per-material latent codes (off: m = 0, one global γ; the ablation)."""
+    """Per-material codes"""
     swatch_init: bool = option(True)
-    """Initialise each material code from its swatch photo's colour and texture statistics."""
+    """Codes from swatches"""
     lr: float = option(5e-3)
-    """Adam learning rate of the MLPs and codes."""
+    """MLP learning rate"""
     lr_grid: float = option(2e-2)
-    """Adam learning rate of the hash tables."""
+    """Hash learning rate"""
     lr_final_ratio: float = option(0.1)
-    """Learning rate at the last step relative to the first (exponential decay)."""
+    """Final/initial rate"""
     loss_space: Literal["srgb", "linear"] = option("srgb")
-    """Space of the reconstruction and texture losses: `srgb` compares sRGB-encoded colours (the
-    space the images are viewed and scored in: dark fabric gets its share of the error), `linear`
-    compares linear radiance (bright regions dominate)."""
+    """Loss colour space"""
     w_opacity: float = option(0.01)
-    """Weight of the opacity term (accumulated opacity against the ingest mask, BCE)."""
+    """Opacity loss weight"""
     w_distortion: float = option(1e-3)
-    """Weight of the distortion term (concentrates each ray's weights; density regulariser)."""
+    """Distortion loss weight"""
     w_texture: float = option(0.1)
-    """Weight of the texture-statistics term (patch gradients and standard deviations)."""
+    """Texture loss weight"""
     w_normals: float = option(0.02)
-    """Weight of agreement with the normals stage (1 − cos, by its confidence)."""
+    """Normals loss weight"""
     w_temporal: float = option(0.01)
-    """Weight of temporal smoothness of the indirect response along the dynamic sequence's lights."""
+    """Temporal loss weight"""
     w_assign_entropy: float = option(1e-3)
-    """Weight of the material-assignment entropy (pushes each point towards one material)."""
+    """Material entropy weight"""
     max_displacement_rel: float = option(0.004)
-    """Largest learned correction of the mesh surface, along the surface normal, as a fraction
-    of the bounding-box diagonal (0 = off; each ray's shell centre moves by u / |n·d|). The mesh
-    is about 2 mm off the cloth, so each view read the texture at a different cloth point; a
-    wide shell does not fix that (its density fills the shell and every ray stops at its front).
-    On `small` (mesh v4, the field learning at the hash tables' rate): off 28.88 dB / SSIM
-    0.887, 0.004 29.35 / 0.905 (the test views' median depth error 2.0-2.3 → 1.1-1.4 mm), 0.012
-    29.39 / 0.906. With mesh v5 at the MLPs' rate (`make_optimizer`), 0.004: 29.46 / 0.903
-    (seed 1: 29.76 / 0.905). Without displacement on the ground-truth mesh: 30.51 / 0.931."""
+    """Max shift x diagonal; 0 off"""
     displacement_resolution: int = option(512)
-    """Finest grid resolution (cells along the bounding box) of the displacement field; on
-    `small` (mesh v4, hash tables' rate) 1024 was no better than 512 (29.09 against 29.35 dB)."""
+    """Finest shift cells"""
     w_saturation: float = option(1e-3)
-    """Weight of the penalty on the appearance head's raw outputs beyond ±4 (`saturation_penalty`).
-    Without it an output can be driven far past ±4, where its sigmoid stops learning: in two of
-    six seed-0 runs on `small` with other meshes or settings, velvet's and the sequins' green
-    albedo ended at 0.87-0.95 (logits 5.4 and 15.8 in one of them) where the cloth's median is
-    0.17 and 0.03, and velvet fell to 25.4 and 26.7 dB (33-37 otherwise). With 1e-3 the run that had given 28.22 dB gave 29.36
-    (velvet 35.4); on the default mesh seed 0 / seed 1 gave 29.46 / 29.76 dB, SSIM 0.901 /
-    0.904, against 29.46 / 29.76 and 0.903 / 0.905 without."""
+    """Saturation loss weight"""
     normal_smoothing: int = option(10)
-    """Rounds of neighbour averaging of the mesh's vertex normals, the base of the shading normal
-    and the side shadow rays are judged by (stored in the checkpoint: the render and evaluate
-    stages shade with the same normals). The TSDF mesh is bumpy at its triangles' scale; on
-    `small` (600 steps) 0 rounds gave 27.55 dB / SSIM 0.831, 3 gave 27.94 / 0.853, 10 gave
-    28.00 / 0.854; at the default 1500 steps 10 rounds gave 28.51 / 0.872."""
+    """Shading normal rounds"""
     edge_supersample: int = option(4)
-    """In rendering, the pixels along the mesh's silhouette (each of their sub-pixel squares when
-    `pixel_supersample` > 1) are cast again on this many² rays, and the share that hits (the
-    coverage) scales the colour of the pixel's ray: a camera pixel there blends the garment with
-    the dark stage (0 or 1: off, a pixel whose centre ray hits is all garment). On `small` (same
-    weights, 2500 steps): seed 0 29.91 → 29.96 dB, SSIM 0.925 → 0.926, ST-LPIPS 0.024 → 0.023,
-    relight 33.95 → 34.05 dB; seed 1 30.09 → 30.14 dB, 0.922 → 0.924. Training keeps one ray per
-    pixel centre: with the same coverage in training, seeds 0 / 1 gave 30.10 / 29.98 dB, ST-LPIPS
-    0.029, relight 33.39 / 32.99 dB."""
+    """Silhouette rays per side"""
     pixel_supersample: int = option(2)
-    """In rendering, each pixel is the mean of this many² rays through a stratified grid of
-    sub-pixel squares, as a camera pixel integrates the light over its area (1: one ray through
-    the pixel centre); along the silhouette each sub-pixel's coverage comes from
-    `edge_supersample`² rays over its square. Training keeps one ray per pixel centre. Costs this
-    many² times the rendering of an image (the nerf and evaluate stages' test renders; the render
-    stage's interactive path draws one ray per pixel). On `small` (seed 0, the same training): 1 → 2
-    gave 30.03 → 30.17 dB, SSIM 0.9257 → 0.9281, relight 33.71 → 33.90 dB, ST-LPIPS 0.0259 →
-    0.0262, and 96 → 343 ms per evaluation image; 3 gave the same as 2 (30.17 dB, 0.9282)."""
+    """Rays per pixel side"""
     shadow_offset_rel: float = option(0.002)
-    """Shadow rays start this far off the surface (fraction of the bounding-box diagonal)."""
+    """Shadow offset x diagonal"""
     seed: int = option(0)
-    """Random seed (initialisation and ray batches); CPU runs are deterministic for a seed."""
+    """Random seed"""
     render_previews: int = option(4)
-    """Test renders written as sRGB PNG previews (prediction | ground truth)."""
+    """Preview PNGs"""
     checkpoint_every: int = runtime_option(250)
-    """Save the resumable training state every this many steps."""
+    """Checkpoint period, steps"""
     device: Literal["auto", "cpu", "cuda"] = runtime_option("auto")
-    """Where to train: auto picks CUDA when available."""
+    """auto: CUDA if any"""
     mixed_precision: bool = runtime_option(True)
-    """fp16 autocast for the networks on CUDA (compositing and losses stay float32)."""
+    """fp16 on CUDA"""
 
 
 def _device(cfg) -> str:

@@ -57,53 +57,41 @@ THRESHOLDS = (11.25, 22.5, 30.0)
 @dataclass(frozen=True)
 class NormalsConfig:
     mesh_normal_smoothing: int = option(10)
-    """Rounds of neighbour averaging of the mesh's vertex normals (the TSDF mesh is bumpy at the
-    voxel scale). Measured on tiny's reconstructed mesh, mesh-normal error 13.8° with 0 rounds,
-    9.0° with 5, 8.5° with 10, 8.6° with 20."""
+    """Smoothing rounds"""
     saturation: float = option(0.995)
-    """Linear value from which an observation counts as clipped (robust PS drops it)."""
+    """Clip level (linear)"""
     dark_level: float = option(0.002)
-    """Robust PS drops observations darker than this linear value in every channel (noise)."""
+    """Drop darker (linear)"""
     dark_frac: float = option(0.05)
-    """Robust PS drops observations darker than this fraction of the pixel's brightest
-    irradiance-normalised one (attached shadow, grazing light)."""
+    """Drop darker x pixel max"""
     min_cos: float = option(0.05)
-    """Robust PS: observations whose light lies less than asin(min_cos) above the horizon of the
-    current normal estimate get no weight."""
+    """Min light elevation (cos)"""
     specular_angle_deg: float = option(20.0)
-    """Robust PS drops lights within this angle of the mirror direction of the view about the mesh
-    normal (where highlights and glints are), unless fewer than `min_lights` would remain; 0
-    turns it off."""
+    """Drop mirror lights, deg; 0 off"""
     min_lights: int = option(4)
-    """Robust PS needs this many usable observations at a pixel, else the pixel gets the mesh
-    normal and PS confidence 0. 4, not 3: a 3-light fit has no redundancy to reject a glint with
-    (small, GT geometry, 3 views: sequins 14.4° → 7.0° fused, others unchanged)."""
+    """Lights needed per pixel"""
     shadow_rays: bool = option(True)
-    """Robust PS drops observations the mesh shadows (one shadow ray per pixel and light)."""
+    """Drop mesh-shadowed lights"""
     shadow_offset: float = option(0.003)
-    """Shadow rays start this fraction of the mesh's bounding-box diagonal off the surface (a
-    reconstructed mesh is not exact; too small an offset shadows a surface by its own bumps)."""
+    """Shadow offset x diagonal"""
     iterations: int = option(6)
-    """Robust PS: reweighting rounds."""
+    """Reweighting rounds"""
     tukey_c: float = option(3.0)
-    """Robust PS: residuals beyond this many robust scales get no weight."""
+    """Tukey cutoff, robust scales"""
     noise_floor: float = option(0.01)
-    """Smallest residual scale assumed, as a fraction of the albedo (keeps 3-light fits and the
-    confidence honest)."""
+    """Min residual x albedo"""
     ref_std_deg: float = option(3.0)
-    """Confidence = 1 / (1 + (predicted angular std / ref_std_deg)²)."""
+    """Confidence scale, deg"""
     mesh_weight: float = option(0.2)
-    """Weight of the mesh normal in the fusion relative to a fully confident PS normal."""
+    """Mesh weight in fusion"""
     deviation_deg: float = option(15.0)
-    """Fusion: a PS normal θ away from the mesh normal keeps 1 / (1 + (θ / deviation_deg)²) of its
-    confidence (sheen and glints bias PS far more than weave or folds tilt the surface); 0 off."""
+    """Fusion falloff, deg; 0 off"""
     grazing_cos: float = option(0.2)
-    """Mesh-normal confidence ramps from 0 to 1 as the view's cosine to the normal rises to this."""
+    """Mesh confidence ramp (cos)"""
     self_prior: bool = option(True)
-    """Without a mesh (one camera), run robust PS twice, the first pass's normals serving as the
-    prior of the second (its horizon and mirror-direction rules); off: one pass with no prior."""
+    """No mesh: two PS passes"""
     chunk_pixels: int = option(40000, affects_output=False)
-    """Pixels processed at once (memory: about chunk · lights · 200 bytes)."""
+    """Pixels per chunk (memory)"""
 
 
 def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:

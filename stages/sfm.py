@@ -43,66 +43,49 @@ from .imaging import luminance, to_display_u8
 @dataclass(frozen=True)
 class SfmConfig:
     max_image_size: int = option(2400)
-    """Longest image side for feature extraction; larger shots are downscaled (intrinsics scaled)."""
+    """SIFT image side, px; less: faster"""
     max_features: int = option(8192)
-    """SIFT features per image."""
+    """SIFT features per image"""
     first_octave: Literal["auto", -1, 0] = option("auto")
-    """SIFT's first octave: -1 doubles the image first (finer features, 4× the work), 0 starts at
-    the image itself; auto is -1 for images up to `upsample_max_size`, else 0."""
+    """-1: image doubled first"""
     upsample_max_size: int = option(1600)
-    """Longest side up to which `first_octave: auto` doubles the image."""
+    """auto: -1 up to this side, px"""
     feature_image: Literal["best_lit", "median"] = option("best_lit")
-    """Image each camera gives to SIFT: its best-lit shot, or the per-pixel median over its shots
-    (suppresses view-dependent highlights and glints, which do not match across views)."""
+    """Image given to SIFT"""
     matching: Literal["auto", "exhaustive", "retrieval", "sequential"] = option("auto")
-    """Pair selection; auto is exhaustive up to `exhaustive_max_images` cameras, retrieval beyond:
-    each image matched with its `retrieval_neighbours` most similar (a bag of visual words learned
-    from the capture's own features), so matching grows as n·k, not n². `sequential` matches each
-    image with the next 10 by name (a video)."""
+    """Pairs; auto: by rig size"""
     guided_matching: Literal["never", "fallback", "always"] = option("fallback")
-    """Re-match each verified pair under its two-view geometry: more matches on small, plain
-    views, slightly less accurate poses on rich ones. `fallback` does it only when the first
-    model leaves cameras out (tiny: 12 of 12 registered instead of 7; small: not needed)."""
+    """Re-match by 2-view geometry"""
     exhaustive_max_images: int = option(20)
-    """Largest rig matched exhaustively under `matching: auto`."""
+    """auto: exhaustive up to N"""
     retrieval_neighbours: Annotated[int, Field(ge=1)] = option(15)
-    """Images each image is matched with under retrieval (a pair is kept when either side picks the
-    other); more finds more overlap at a linear cost."""
+    """Per image; more: slower"""
     mapper: Literal["incremental", "global"] = option("incremental")
-    """COLMAP's incremental mapper or the global (GLOMAP) one."""
+    """COLMAP mapper"""
     refine_intrinsics: bool = option(False)
-    """Let bundle adjustment refine calibrated intrinsics (off: they are held fixed)."""
+    """Let BA move intrinsics"""
     principal_point_min_views: Annotated[int, Field(ge=0)] = option(8)
-    """A lens shared by at least this many uncalibrated cameras (cameras[].intrinsics_group) has its
-    principal point refined by bundle adjustment too, not held at the image centre; 0: never."""
+    """Refine shared centre from N; 0 off"""
     use_masks: bool = option(True)
-    """Extract features only on the garment (ingest masks, dilated)."""
+    """Garment-only features"""
     peak_threshold: float = option(0.004)
-    """SIFT contrast threshold (COLMAP's default 0.0067 finds too few features on plain fabric)."""
+    """SIFT contrast; lower: more"""
     min_inliers: int = option(15)
-    """Fewest verified matches to register an image (COLMAP's default 30 suits large photos)."""
+    """Matches to register"""
     use_board_frame: bool = option(True)
-    """Use board shots at known stage poses (manifest board.stage_poses) as control points: the
-    model goes to the stage frame (where the lights are), metric, and a bundle adjustment with
-    the control points held fixed refines the poses."""
+    """Posed board sets the frame"""
     control_weight: int = option(16)
-    """Weight of each board-corner observation against a SIFT observation in the adjustment
-    (inverse variance: on small, SIFT residuals are 0.31 px RMS and corner residuals 0.06 px, a
-    ratio of 27; 16 gave 0.030° median rotation error, 1 gave 0.063°, 64 gave 0.024°)."""
+    """Board corner weight in BA"""
     seed: int = option(0)
-    """Random seed of COLMAP's RANSAC and mapper (results are deterministic for a seed)."""
+    """RANSAC and mapper seed"""
     num_threads: int = option(-1, affects_output=False)
-    """Threads for feature extraction and matching (-1: all cores). The result does not depend on
-    it: each image's features and each pair's verification (seeded by `seed`) are computed alone."""
+    """Threads; -1: all cores"""
     refine_given_poses: bool = option(False)
-    """Let bundle adjustment move the poses the manifest gives for some cameras (off: they are held
-    fixed and SfM registers the other cameras around them)."""
+    """Let BA move given poses"""
     given_max_deg: Annotated[float, Field(gt=0.0)] = option(3.0)
-    """A given pose whose rotation differs from the SfM fit by more than this (degrees) is reported
-    as contradicted and not used; lower it to catch smaller manifest errors."""
+    """Given pose max misfit, deg"""
     given_max_rel: Annotated[float, Field(gt=0.0)] = option(0.03)
-    """A given pose whose centre lies further than this fraction of the rig's size from the SfM fit
-    is reported as contradicted and not used."""
+    """Given pose max misfit x rig"""
 
 
 def _colmap_camera(intr: dict, scale: float) -> tuple[str, list[float]]:

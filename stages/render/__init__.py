@@ -39,45 +39,43 @@ __all__ = ["Render", "RenderConfig"]
 @dataclass(frozen=True)
 class RenderConfig:
     texels_per_edge: int = option(3)
-    """Student texture resolution: lattice segments per mesh edge (texels ≈ vertices · n²)."""
+    """Texels per edge; more: finer"""
     features: int = option(16)
-    """Feature channels per student texel."""
+    """Features per texel"""
     hidden: int = option(32)
-    """Width of the student's MLP (features → the full field's composited feature, opacity, depth)."""
+    """Student MLP width"""
     distill_steps: int = option(2000)
-    """Distillation iterations."""
+    """Distillation steps"""
     distill_batch: int = option(8192)
-    """Rays per distillation iteration (feature, opacity and depth targets)."""
+    """Rays per step"""
     output_batch: int = option(1024)
-    """Rays of each batch also matched on their per-light responses (through the frozen heads)."""
+    """Rays matched per light"""
     distill_scale: float = option(0.5)
-    """Training cameras are ray cast at this fraction of their resolution for the distillation set."""
+    """Camera scale for distilling"""
     lr: float = option(0.02)
-    """Adam learning rate of the texture (the MLP's is 0.3×), decayed 10× over the run."""
+    """Texture learning rate"""
     w_output: float = option(1.0)
-    """Weight of the response term of the distillation loss (0: features only)."""
+    """Response loss weight"""
     seed: int = option(0)
-    """Seed of the student's initialisation and batches."""
+    """Student seed"""
     resolutions: tuple[str, ...] = option(("256x192", "640x480"))
-    """Benchmark resolutions (WIDTHxHEIGHT); the first is the headline `render.*` metrics'."""
+    """Bench sizes, WxH"""
     bench_seconds: float = option(10.0)
-    """Length of the built-in benchmark timeline in seconds."""
+    """Bench length, s"""
     bench_fps: float = option(30.0)
-    """Frame rate of the benchmark timeline (frames = seconds × fps for the student)."""
+    """Bench frame rate"""
     full_frames: int = option(30)
-    """Frames of the timeline (evenly spread) the full model renders per benchmark run."""
+    """Full-model bench frames"""
     refine_rays: int = runtime_option(8192)
-    """Progressive refinement: pixels per frame whose student features the full field replaces."""
+    """Progressive pixels per frame"""
     overlap: bool = runtime_option(True)
-    """Run the geometry pass of frame t+1 in a thread while the neural pass of frame t runs."""
+    """Overlap geometry, neural"""
     neural_threads: int = runtime_option(1)
-    """torch intra-op threads of this stage's networks (distillation and the neural pass); 0: as
-    run.threads. 1 leaves the other core to the geometry thread; on a shared 2-core machine 2
-    OpenMP threads measured 5× slower than 1 (threads spin-waiting for a preempted peer)."""
+    """Torch threads; 0: run.threads"""
     device: Literal["auto", "cpu", "cuda"] = runtime_option("auto")
-    """Where the networks run: auto picks CUDA when available."""
+    """auto: CUDA if any"""
     mixed_precision: bool = runtime_option(True)
-    """fp16 autocast for the networks on CUDA."""
+    """fp16 on CUDA"""
 
 
 class _Ctx:
