@@ -563,8 +563,9 @@ def summary_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def add_command(cli) -> None:
-    """Register `pipeline bench` on the click group."""
+def add_command(cli, run_cli) -> None:
+    """Register `pipeline bench` on the click group; `run_cli(argv, registry=...)` runs a
+    `pipeline` command line in-process (the bench's own runs), so this module needs no `cli`."""
     import click
 
     @cli.command("bench")
@@ -583,8 +584,6 @@ def add_command(cli) -> None:
     def bench(state, quick, out, sizes, capture_opts, stages, seed, no_peers) -> None:
         """Time against error for named settings of every stage, beside the plain library baselines
         a user would otherwise run (peers), and scaling with capture size."""
-        from .cli import main
-
         captures = {}
         for item in capture_opts:
             size, sep, path = item.partition("=")
@@ -602,7 +601,7 @@ def add_command(cli) -> None:
                                  "with --capture NAME=DIR")
         registry = state.get_registry()
         stage_list = [s.strip() for s in stages.split(",") if s.strip()] if stages else None
-        result = run_bench(out, size_list, quick, captures, stage_list, seed, registry, main,
+        result = run_bench(out, size_list, quick, captures, stage_list, seed, registry, run_cli,
                            lambda m: click.echo(m, err=True), peers=not no_peers)
         click.echo(summary_table(result))
         for stage, s in result["analysis"]["scaling"].items():

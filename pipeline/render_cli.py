@@ -41,7 +41,7 @@ def stage_views(runner, capture_dir: Path, command: str) -> tuple:
 
 def _mark_debug(ctx: click.Context, _param, value):
     if value:
-        from .cli import AppState
+        from .app import AppState
 
         ctx.find_object(AppState).debug = True
     return value
@@ -80,7 +80,7 @@ def render(state, capture_dir, camera, lighting, out, mode, size, fps, duration,
 
     Exit 0: written; 2: bad input (an unknown camera, a malformed timeline naming its key, the
     stages it needs not up to date)."""
-    from .cli import _load
+    from .app import load_runner as _load
 
     runner, _ = _load(state, capture_dir, work_dir, preset, config_file, overrides)
     stage, views = stage_views(runner, capture_dir, "pipeline render")
@@ -118,7 +118,7 @@ def export(state, capture_dir, fmt, out, texture_size, variants, work_dir, prese
     """Export the garment: the mesh UV-unwrapped with textures baked from the trained field.
 
     Exit 0: written; 2: bad input (the stages it needs not up to date, a bad texture size)."""
-    from .cli import _load
+    from .app import load_runner as _load
 
     runner, _ = _load(state, capture_dir, work_dir, preset, config_file, overrides)
     stage, views = stage_views(runner, capture_dir, "pipeline export")
@@ -153,7 +153,7 @@ def view(state, capture_dir, port, host, static, lighting, texture_size, no_vari
 
     Serves until Ctrl-C (offline: every script ships with the package). Exit 0: served or
     written; 2: bad input (no trained field yet, a port in use, a malformed timeline)."""
-    from .cli import _load
+    from .app import load_runner as _load
     from .serve import SiteServer
 
     if lighting is not None and not Path(lighting).is_file():
