@@ -27,3 +27,7 @@ render:
   distill_steps: 500
   resolutions: ["256x192"]
   full_frames: 10
+# evaluate: the targets are set for the `small` capture with the default preset; a fast run shows
+# them as a reference, not as pass or fail.
+evaluate:
+  targets_as_reference: true

@@ -79,7 +79,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("calibrate", "k1k2", ("calibrate.distortion_model=k1k2",)),
     Setting("calibrate", "no_refine", ("calibrate.refine_corners=false",)),
     Setting("sfm", "default"),
-    Setting("sfm", "features_8192", ("sfm.max_features=8192",)),
+    Setting("sfm", "default preset", preset="default"),
     Setting("sfm", "features_1024", ("sfm.max_features=1024",)),
     Setting("sfm", "scale_0.5", ("sfm.max_image_size={half_size}",)),
     Setting("mesh", "fast"),
@@ -106,7 +106,7 @@ QUICK_SETTINGS: tuple[Setting, ...] = (
     Setting("ingest", "default"),
     Setting("calibrate", "default"),
     Setting("sfm", "default"),
-    Setting("sfm", "features_8192", ("sfm.max_features=8192",)),
+    Setting("sfm", "default preset", preset="default"),
     Setting("sfm", "features_1024", ("sfm.max_features=1024",)),
     Setting("sfm", "scale_0.5", ("sfm.max_image_size={half_size}",)),
 )

@@ -186,6 +186,7 @@ def write_report(runner: Runner, plan: list[StagePlan]) -> tuple[Path, Path]:
         generated=time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(data["generated_at"])),
         escape=html.escape, counts={s: sum(r["status"] == s for r in data["summary"])
                                     for s in ("pass", "fail", "missing")},
+        reference=any(r.get("reference") for r in data["summary"]),
         config_json=json.dumps)
     atomic_write_text(html_path, page)
     return metrics_path, html_path

@@ -75,6 +75,8 @@ class EvaluateConfig:
     """Min FPS"""
     render_student_psnr_gap_db_max: float = runtime_option(1.5)
     """Max student gap, dB"""
+    targets_as_reference: bool = runtime_option(False)
+    """Targets shown, not judged"""
 
 
 def metric_targets(cfg: EvaluateConfig) -> list[dict]:
@@ -100,6 +102,8 @@ def metric_targets(cfg: EvaluateConfig) -> list[dict]:
     if cfg.sfm_all_registered:
         out.insert(2, {"metric": "sfm.registered", "op": "==", "value": {"metric": "sfm.images"},
                        "source": "evaluate.sfm_all_registered"})
+    if cfg.targets_as_reference:  # the targets are set for `small` with the default preset
+        out = [{**row, "reference": True} for row in out]
     return out
 
 

@@ -44,7 +44,7 @@ from .imaging import luminance, to_display_u8
 class SfmConfig:
     max_image_size: int = option(2400)
     """SIFT image side, px; less: faster"""
-    max_features: int = option(8192)
+    max_features: int = option(4096)
     """SIFT features per image"""
     first_octave: Literal["auto", -1, 0] = option("auto")
     """-1: image doubled first"""

@@ -119,6 +119,17 @@ def test_targets_are_runtime_settings_and_rejudge_without_rerunning(evaluated, t
     assert data["stages"]["evaluate"]["status"] == "cached" and data["stages"]["evaluate"]["key"].startswith(key)
     row = next(r for r in data["summary"] if r["metric"] == "mesh.fscore")
     assert row["target"] == 0.999 and row["status"] == "fail"
+    html = (evaluated / "report" / "index.html").read_text()
+    assert 'class="fail">fail</td>' in html and "shown for reference" not in html
+    # the fast preset's way: the same targets as a reference, no red verdict
+    code = main(["report", str(tiny_capture), "--work", str(evaluated), "--set", "evaluate.mesh_fscore_min=0.999",
+                 "--set", "evaluate.targets_as_reference=true"], registry=registry_without_field())
+    assert code == 0
+    data = json.loads((evaluated / "report" / "metrics.json").read_text())
+    row = next(r for r in data["summary"] if r["metric"] == "mesh.fscore")
+    assert row["status"] == "fail" and row["reference"] is True  # the numbers say it; the page does not judge
+    html = (evaluated / "report" / "index.html").read_text()
+    assert "shown for reference" in html and 'class="fail"' not in html and ">not reached</td>" in html
 
 
 def test_pass_fail_logic_on_hand_made_metrics():
