@@ -61,9 +61,10 @@ def test_quick_bench_records_every_setting_through_the_runner(quick):
         assert p["status"] == "ran", p
         assert p["seconds"] > 0 and p["cpu_seconds"] > 0 and p["peak_rss_mb"] > 50
         assert math.isfinite(p["value"]) and p["metric"].startswith(p["stage"] + ".")
-    # the three sfm settings shared one ingest and one calibrate run through the cache
+    # the sfm settings shared one ingest and one calibrate run through the cache
     work = quick / "work" / "tiny" / "stages"
-    assert [len(list((work / s).iterdir())) for s in ("ingest", "calibrate", "sfm")] == [1, 1, 3]
+    n_sfm = sum(s.stage == "sfm" for s in QUICK_SETTINGS)
+    assert [len(list((work / s).iterdir())) for s in ("ingest", "calibrate", "sfm")] == [1, 1, n_sfm]
     for name in result["figures"]:
         assert (quick / name).read_bytes()[:4] == b"\x89PNG"
     assert result["analysis"]["scaling"]["sfm"]["alpha"] is None  # one size: nothing to fit

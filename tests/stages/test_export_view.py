@@ -364,7 +364,10 @@ def test_material_swap_and_the_spot(page, tiny_site):
     page.call("([r]) => window.viewer.setVariant(r, null)", [region])
     assert np.abs(page.screenshot().astype(np.float32) - before).max() <= 1.0  # back as captured
     # the spot, dragged with the mouse: it moves, and stays on its sphere around the garment
-    page.call("window.viewer.setPattern({}); window.viewer.setSpot({on: true})")
+    # from the first capture camera, which the spot starts in front of (earlier tests left the
+    # view at a test camera, from which the spot lights the far side)
+    page.call("window.viewer.setCamera(window.viewer.cameraIds()[0]); window.viewer.setCamera('orbit'); "
+              "window.viewer.setPattern({}); window.viewer.setSpot({on: true})")
     lit = page.screenshot()
     assert (lit.max(axis=2) > 2).mean() > 0.01  # the short test training's field is dark: any light counts
     p0 = np.array(page.call("window.viewer.spot()"))
