@@ -13,6 +13,8 @@ Outputs (in the stage folder):
 
 Shots are decoded in parallel threads straight to 16-bit linear (a table for 8-bit files) and
 written into the memory-mapped arrays, so memory holds a few shots at a time whatever their number.
+The background classification, the mask estimate and the luminance summaries are in
+`stages.backgrounds`.
 """
 
 from __future__ import annotations
@@ -31,9 +33,9 @@ from pipeline.config import option
 from pipeline.errors import StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
+from .backgrounds import (ARRAY_SCALE, classify_background, estimate_mask, garment_levels, luminance_u16, mask_iou,
+                          summary_image)
 from .imaging import ImageDecodeError, decode_image_u16
-
-ARRAY_SCALE = 65535.0
 
 
 @dataclass(frozen=True)
@@ -123,7 +125,7 @@ class Ingest(Stage):
             del image
             job.records[i] = {"index": i, "file": shot.file, "pattern": shot.pattern, "time": shot.time,
                               "encoding": shot.encoding, "saturated": round(saturated, 6),
-                              "_lum": _summary_image(lum)}
+                              "_lum": summary_image(lum)}
             with job.lock:
                 if job.lum_max is None:
                     job.lum_max = lum
@@ -187,12 +189,9 @@ class Ingest(Stage):
             mask = estimate_mask(job.lum_max, cfg)
             source = "estimated from the lit shots"
         cv2.imwrite(str(ctx.out_dir / "masks" / f"{cam.id}.png"), mask.astype(np.uint8) * 255)
-        small_mask = None
-        for r in records:
-            lum = r.pop("_lum").astype(np.float32)
-            if small_mask is None:
-                small_mask = cv2.resize(mask.astype(np.float32), lum.shape[::-1], interpolation=cv2.INTER_AREA) > 0.5
-            r["garment_level"] = float(lum[small_mask].mean()) if small_mask.any() else 0.0
+        summaries = [r.pop("_lum") for r in records]
+        for r, level in zip(records, garment_levels(summaries, mask)):
+            r["garment_level"] = level
         best = max(records, key=lambda r: (r["saturated"] < 0.02, ctx.capture.is_training_shot(job.shots[r["index"]]),
                                            r["garment_level"]))
         entry = {"width": cam.width, "height": cam.height, "array": f"shots/{cam.id}.npy",
@@ -201,8 +200,7 @@ class Ingest(Stage):
         iou = None
         if gt_mask is not None and source != FULL_FRAME:
             gt = cv2.imread(str(ctx.input_path(gt_mask)), cv2.IMREAD_GRAYSCALE) > 127
-            union = np.logical_or(gt, mask).sum()
-            iou = float(np.logical_and(gt, mask).sum() / union) if union else 1.0
+            iou = mask_iou(gt, mask)
         return entry, iou
 
     @staticmethod
@@ -238,76 +236,7 @@ class Ingest(Stage):
 
 
 FULL_FRAME = "full frame (lit background: no garment mask estimated)"
-SUMMARY_PIXELS = 16384
-"""Pixels of the reduced luminance kept per shot for its garment level (memory stays bounded)."""
-
-
-def luminance_u16(image: np.ndarray) -> np.ndarray:
-    """Linear luminance in [0, 1] (float32) of a uint16 linear RGB image."""
-    import cv2
-    weights = np.array([[0.2126, 0.7152, 0.0722]], np.float32) / np.float32(ARRAY_SCALE)
-    return cv2.transform(image.astype(np.float32), weights)
-
-
-def _summary_image(lum: np.ndarray) -> np.ndarray:
-    import cv2
-    h, w = lum.shape
-    s = max(1.0, float(np.sqrt(h * w / SUMMARY_PIXELS)))
-    if s <= 1.0:
-        return lum.astype(np.float16)
-    size = (max(1, int(round(w / s))), max(1, int(round(h / s))))
-    return cv2.resize(lum, size, interpolation=cv2.INTER_AREA).astype(np.float16)
 
 
 def _id_range(ids: list[str]) -> str:
     return ", ".join(ids) if len(ids) <= 4 else f"{ids[0]} ... {ids[-1]}"
-
-
-def classify_background(lum_max: np.ndarray, cfg: IngestConfig) -> dict:
-    """Dark stage or lit background, from the image border of the per-pixel brightest shot.
-
-    The level is the border band's median, the spread its 10-90 % range, both as fractions of the
-    bright level (99.5th percentile of the whole image). A garment on a dark stage leaves the
-    border near black even where it reaches the border in places."""
-    h, w = lum_max.shape
-    level = float(np.percentile(lum_max, 99.5))
-    b = max(1, int(round(cfg.background_border * min(h, w))))
-    band = np.concatenate([lum_max[:b].ravel(), lum_max[-b:].ravel(), lum_max[b:-b, :b].ravel(),
-                           lum_max[b:-b, -b:].ravel()])
-    if level <= 0 or band.size == 0:
-        return {"kind": "dark", "level": 0.0, "spread": 0.0}
-    p10, p50, p90 = np.percentile(band, [10, 50, 90])
-    rel, spread = float(p50 / level), float((p90 - p10) / level)
-    if cfg.background == "auto":
-        kind = "dark" if rel <= cfg.dark_background_max else "lit"
-    else:
-        kind = cfg.background
-    return {"kind": kind, "level": round(rel, 5), "spread": round(spread, 5)}
-
-
-def estimate_mask(lum_max: np.ndarray, cfg: IngestConfig) -> np.ndarray:
-    """Garment = brighter than the dark stage in at least one shot, cleaned up morphologically."""
-    import cv2
-    level = float(np.percentile(lum_max, 99.5))
-    if level <= 0:
-        return np.zeros(lum_max.shape, bool)
-    dark = lum_max[lum_max <= np.percentile(lum_max, 25)]
-    noise_floor = float(np.median(dark) + 10 * 1.4826 * np.median(np.abs(dark - np.median(dark))))
-    mask = (lum_max > max(cfg.mask_threshold * level, noise_floor)).astype(np.uint8)
-    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if count > 1:
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        keep = np.zeros(count, bool)
-        keep[1:] = areas >= cfg.mask_min_component * areas.max()
-        mask = keep[labels].astype(np.uint8)
-    # Fill small holes (noise, dark thread) but keep large ones (real gaps in the garment).
-    inverse = (1 - mask).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(inverse, connectivity=4)
-    if count > 1:
-        x, y, w, h, area = (stats[:, k] for k in range(5))
-        touches_border = (x == 0) | (y == 0) | (x + w == mask.shape[1]) | (y + h == mask.shape[0])
-        fill = (~touches_border) & (area <= cfg.mask_max_hole * mask.size)
-        fill[0] = False
-        mask = mask | fill[labels]
-    return mask.astype(bool)

@@ -35,9 +35,7 @@ from pipeline.config import option, runtime_option
 from pipeline.errors import StageFailed, StageInputError
 from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
-from .geometry import closest_point_to_lines
 from .ground_truth import align_to_ground_truth, ground_truth_files
-from .imaging import luminance
 
 
 @dataclass(frozen=True)
@@ -136,8 +134,7 @@ class Mesh(Stage):
         import open3d as o3d
         import torch
 
-        from . import mvs
-        from .raycast import MeshCaster
+        from . import meshing, mvs
 
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
@@ -158,7 +155,8 @@ class Mesh(Stage):
         patterns = self._patterns(index, ids, held_out)
         channels = (["median"] if cfg.match_median else []) + patterns[:cfg.patterns]
         ctx.say(f"{len(ids)} views, matching on {', '.join(channels)}, device {device.type}")
-        views, colours, originals = self._load_views(ctx, ingest, index, cameras, ids, patterns, cfg)
+        views, colours, originals = meshing.load_views(ingest.dir, index, cameras, ids, patterns, cfg,
+                                                       progress=ctx.progress)
 
         unmasked = [c for c in ids if index["cameras"][c].get("mask_source", "").startswith("full frame")]
         if unmasked:
@@ -170,12 +168,13 @@ class Mesh(Stage):
                 ctx.skip_substep("the manifest's region", "it is given in the stage frame, and sfm's poses are in "
                                  "a normalised frame (give board stage poses or extrinsics)")
             use_region = region is not None and in_stage
-            hull = self._region_box(sfm, cfg, (region.lo, region.hi) if use_region else None)
+            hull = meshing.region_hull(cfg, (region.lo, region.hi) if use_region else None,
+                                       None if use_region else meshing.sparse_points(sfm.artifact("model")))
             what = "the manifest's region" if use_region else "the sparse points' box"
             ctx.say(f"no garment masks for {len(unmasked)} of {len(ids)} cameras (lit background): depths searched "
                     f"inside {what} ({' x '.join(f'{x:.3g}' for x in hull.hi - hull.lo)}) instead of a visual hull")
         else:
-            hull = self._hull(ctx, sfm, views, cfg, device)
+            hull = meshing.carve_hull(views, cfg, device, self._sparse_points(ctx, sfm))
         lo, hi = hull.occupied_bounds()
         diag = float(np.linalg.norm(hi - lo))
         centre = 0.5 * (lo + hi)
@@ -184,19 +183,8 @@ class Mesh(Stage):
             ctx.say(f"visual hull: {int(hull.occupancy.sum())} voxels of {hull.voxel:.4g}, diagonal {diag:.4g}")
 
         neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
-        raw, hull_fronts, t0 = [], [], time.perf_counter()
-        for i in ctx.progress(range(len(views)), total=len(views), desc="plane sweep"):
-            near, far = mvs.hull_depth_bounds(views[i], hull, device=device)
-            hull_fronts.append(near)
-            ok = near > 0
-            near = np.where(ok, np.maximum(near - 2 * hull.voxel, 1e-6), 0).astype(np.float32)
-            far = np.where(ok, np.minimum(far, near + search), 0).astype(np.float32)
-            far = np.where(ok & (far <= near), near + search, far)
-            depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.num_depths,
-                                          window=cfg.window, top_k=cfg.top_k, device=device,
-                                          min_level=cfg.dark_rel * garment_level(views[i]))
-            depth[cost > cfg.max_cost] = 0
-            raw.append(depth)
+        t0 = time.perf_counter()
+        raw, hull_fronts = meshing.hull_sweep(views, hull, neighbours, search, cfg, device, progress=ctx.progress)
         t_sweep = time.perf_counter() - t0
         filtered = mvs.consistency_filter(views, raw, neighbours, max_px=cfg.consistency_px,
                                           max_depth_rel=cfg.consistency_depth_rel, min_views=cfg.min_consistent,
@@ -214,7 +202,7 @@ class Mesh(Stage):
         t0 = time.perf_counter()
 
         def fuse_and_clean(depths):
-            return self._fuse_and_clean(views, depths, colours, cfg, cfg.voxel_rel, diag)
+            return meshing.fuse_and_clean(views, depths, colours, cfg, cfg.voxel_rel, diag)
 
         V, Fc, C, n_fused = fuse_and_clean(filtered)
         if len(Fc) == 0:
@@ -222,8 +210,7 @@ class Mesh(Stage):
         if unmasked:
             ctx.skip_substep("hull fill", "without garment masks the box's walls are not a surface")
         elif cfg.hull_fill:
-            fused = MeshCaster(V, Fc)
-            fills = [mvs.hull_side_fill(v, near, fused) for v, near in zip(views, hull_fronts)]
+            fills = meshing.hull_fill(views, hull_fronts, V, Fc)
             n_fill = sum(int((f > 0).sum()) for f in fills)
             if n_fill:
                 ctx.say(f"hull fill: {n_fill / max(masked, 1):.1%} of garment pixels saw no fused surface; "
@@ -237,7 +224,8 @@ class Mesh(Stage):
         depth_views, depth_maps = views, filtered
         refinement: dict = {"scale": cfg.refine_scale, "applied": False}
         if cfg.refine_scale > 0:
-            refined = self._refine(ctx, cfg, ingest, index, cameras, ids, patterns, V, Fc, diag, centre, device)
+            refined = meshing.refine_mesh(ingest.dir, index, cameras, ids, patterns, cfg, V, Fc, diag, centre, device,
+                                          say=ctx.say, progress=ctx.progress)
             if refined is not None:
                 V, Fc, C, n_fused, depth_views, depth_maps, stats = refined
                 refinement.update(applied=True, **stats)
@@ -247,13 +235,13 @@ class Mesh(Stage):
         final_voxel = cfg.refine_voxel_rel * diag if refinement["applied"] else voxel
         ctx.say(f"TSDF voxel {final_voxel:.4g}: {n_fused} faces fused, {len(Fc)} after clean-up, preview {len(Fp)} "
                 f"({time.perf_counter() - t0:.1f} s with fills{' and refinement' if refinement['applied'] else ''})")
-        _write_ply(ctx.out_dir / "mesh.ply", V, Fc, C)
-        _write_ply(ctx.out_dir / "mesh_preview.ply", Vp, Fp, Cp)
+        meshing.write_ply(ctx.out_dir / "mesh.ply", V, Fc, C)
+        meshing.write_ply(ctx.out_dir / "mesh_preview.ply", Vp, Fp, Cp)
 
         depth_dir = ctx.out_dir / "depth"
         depth_dir.mkdir()
         for cam_id, v, d, orig in zip(ids, depth_views, depth_maps, originals):
-            np.save(depth_dir / f"{cam_id}.npy", _to_original_grid(d, v, orig))
+            np.save(depth_dir / f"{cam_id}.npy", meshing.to_original_grid(d, v, orig))
         frame = cams_doc.get("frame", {})
         metric = bool(frame.get("metric", False))
         info = {"frame": frame.get("description", "sfm frame"), "metric": metric,
@@ -307,95 +295,6 @@ class Mesh(Stage):
         if problems:
             raise StageInputError("mesh config: " + "; ".join(problems) + "; fix them with --set mesh.FIELD=VALUE")
 
-    def _refine(self, ctx, cfg, ingest, index, cameras, ids, patterns, V, Fc, diag, centre, device):
-        """Sweep a narrow range around the first mesh at `refine_scale`, fuse what neighbours
-        confirm at `refine_voxel_rel`, and let the first mesh stand in where the new one leaves a
-        view's garment pixels unseen. Returns the new mesh, its fused face count, the views and
-        refined depth maps at refinement resolution, and the fractions of garment pixels kept by
-        the sweep and filled from the first mesh; None (the first mesh stays) when nothing was
-        refined."""
-        from dataclasses import replace
-
-        from . import mvs
-        from .raycast import MeshCaster
-
-        t0 = time.perf_counter()
-        views, colours, _ = self._load_views(ctx, ingest, index, cameras, ids, patterns,
-                                             replace(cfg, depth_scale=cfg.refine_scale))
-        first = MeshCaster(V, Fc)
-        priors = [mvs.mesh_depth(v, first) for v in views]
-        neighbours = [mvs.select_sources(views, i, cfg.num_sources, target=centre) for i in range(len(views))]
-        ahead, behind = cfg.refine_ahead_rel * diag, cfg.refine_behind_rel * diag
-        raw = []
-        for i in ctx.progress(range(len(views)), total=len(views), desc="refinement sweep"):
-            ok = priors[i] > 0
-            near = np.where(ok, np.maximum(priors[i] - ahead, 1e-6), 0).astype(np.float32)
-            far = np.where(ok, priors[i] + behind, 0).astype(np.float32)
-            depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.refine_depths,
-                                          window=cfg.refine_window, top_k=cfg.top_k, device=device,
-                                          min_level=cfg.dark_rel * garment_level(views[i]))
-            depth[cost > cfg.refine_max_cost] = 0
-            raw.append(depth)
-        refined = mvs.consistency_filter(views, raw, neighbours, max_px=cfg.refine_consistency_px,
-                                         max_depth_rel=cfg.consistency_depth_rel, min_views=cfg.refine_min_consistent,
-                                         device=device)
-        masked = sum(int(v.mask.sum()) for v in views)
-        kept = sum(int((d > 0).sum()) for d in refined)
-        ctx.say(f"refinement sweep at {cfg.refine_scale:g} of the image size, {ahead:.3g} ahead to {behind:.3g} behind "
-                f"the first mesh: {kept / max(masked, 1):.1%} of garment pixels kept ({time.perf_counter() - t0:.1f} s)")
-        if kept == 0:
-            ctx.say("refinement sweep kept no depth; the first mesh stays")
-            return None
-
-        def fuse_and_clean(depths):
-            return self._fuse_and_clean(views, depths, colours, cfg, cfg.refine_voxel_rel, diag)
-
-        V2, F2, C2, n_fused = fuse_and_clean(refined)
-        if len(F2) == 0:
-            ctx.say("refined fusion is empty; the first mesh stays")
-            return None
-        # Where the refined mesh leaves a garment pixel unseen, the first mesh (with its hull fill)
-        # stands in, as the hull did for the first mesh.
-        second = MeshCaster(V2, F2)
-        # Not below the dark level, as in the sweeps: the inside of a collar seen from above is that
-        # dark, and the first mesh fused there gave it a wrong surface (normals 30° off).
-        fills = [np.where((p > 0) & (mvs.mesh_depth(v, second) == 0)
-                          & (v.image[..., 0] >= cfg.dark_rel * garment_level(v)), p, 0).astype(np.float32)
-                 for v, p in zip(views, priors)]
-        n_fill = sum(int((f > 0).sum()) for f in fills)
-        if n_fill:
-            ctx.say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface; "
-                    "the first mesh stands in there")
-            V2, F2, C2, n_fused = fuse_and_clean([np.where(f > 0, f, d).astype(np.float32)
-                                                  for f, d in zip(fills, refined)])
-        return V2, F2, C2, n_fused, views, refined, {"kept": kept / max(masked, 1), "filled": n_fill / max(masked, 1)}
-
-    @classmethod
-    def _load_views(cls, ctx, ingest, index, cameras, ids, patterns, cfg):
-        """`_load_view` of every camera in `ids` at `cfg.depth_scale`: views, colours, originals."""
-        views, colours, originals = [], [], []
-        for cam_id in ctx.progress(ids, desc=f"undistorting at {cfg.depth_scale:g}"):
-            v, colour, orig = cls._load_view(ingest, index["cameras"][cam_id], cameras[cam_id], patterns, cfg)
-            views.append(v)
-            colours.append(colour)
-            originals.append(orig)
-        return views, colours, originals
-
-    @staticmethod
-    def _fuse_and_clean(views, depths, colours, cfg, voxel_rel: float, diag: float):
-        """TSDF fusion at `voxel_rel` of the hull diagonal and pymeshlab clean-up (holes up to
-        `max_hole_rel` of the diagonal, in voxels); the mesh, its vertex colours and the face
-        count before clean-up."""
-        from . import mvs
-
-        voxel = voxel_rel * diag
-        V, Fc, C = mvs.fuse_tsdf(views, depths, voxel=voxel, trunc=cfg.trunc_voxels * voxel, colours=colours)
-        n = len(Fc)
-        V, Fc, C = mvs.clean_mesh(V, Fc, C, min_component_rel=cfg.min_component_rel,
-                                  max_hole_edges=int(round(cfg.max_hole_rel / voxel_rel)),
-                                  target_faces=cfg.target_faces)
-        return V, Fc, C, n
-
     @staticmethod
     def _patterns(index: dict, ids: list[str], held_out: set[str] = frozenset()) -> list[str]:
         """The training lighting patterns shot by every camera, brightest mean garment level first.
@@ -415,104 +314,19 @@ class Mesh(Stage):
         return shared
 
     @staticmethod
-    def _load_view(ingest, entry: dict, cam: dict, patterns: list[str], cfg: MeshConfig):
-        """Undistorted, resized matching channels (square root of luminance), mask and colour."""
-        import cv2
-        from .mvs import View, scaled_intrinsics
+    def _sparse_points(ctx, sfm) -> np.ndarray | None:
+        """sfm's sparse points, to start the hull's box from; None (said why) when its model is unusable."""
+        from .meshing import sparse_points
 
-        shots = np.load(ingest.dir / entry["array"], mmap_mode="r")
-        by_pattern = {}
-        for s in entry["shots"]:
-            by_pattern.setdefault(s["pattern"], s["index"])
-        W, H = int(entry["width"]), int(entry["height"])
-        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
-        dist = np.array((list(cam.get("distortion", [])) + [0.0] * 5)[:5], np.float64)
-        mx, my = cv2.initUndistortRectifyMap(K, dist, None, K, (W, H), cv2.CV_32FC1)
-        w, h = max(8, round(W * cfg.depth_scale)), max(8, round(H * cfg.depth_scale))
-        Kw = scaled_intrinsics(K, w / W, h / H)
-
-        def prep(img, interp):
-            und = cv2.remap(img, mx, my, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            return cv2.resize(und, (w, h), interpolation=cv2.INTER_AREA) if (w, h) != (W, H) else und
-
-        def gray(img):
-            return np.sqrt(np.clip(prep(img.astype(np.float32), cv2.INTER_LINEAR), 0, None))
-
-        lum = [luminance(shots[by_pattern[p]].astype(np.float32) / 65535.0) for p in patterns]
-        channels = [gray(np.median(np.stack(lum), axis=0))] if cfg.match_median else []
-        channels += [gray(x) for x in lum[:cfg.patterns]]
-        colour = np.sqrt(np.clip(prep(shots[by_pattern[patterns[0]]].astype(np.float32) / 65535.0,
-                                      cv2.INTER_LINEAR), 0, 1))
-        mask = cv2.imread(str(ingest.dir / entry["mask"]), cv2.IMREAD_GRAYSCALE)
-        if mask is None:
-            raise StageInputError(f"mesh: cannot read ingest mask {entry['mask']}; re-run ingest (--force ingest)")
-        if cfg.mask_dilate_px > 0:
-            k = 2 * cfg.mask_dilate_px + 1
-            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        mask_w = prep((mask > 127).astype(np.float32), cv2.INTER_NEAREST) > 0.5
-        R = np.array(cam["R"], np.float64)
-        t = np.array(cam["t"], np.float64)
-        view = View(K=Kw, R=R, t=t, width=w, height=h, image=np.stack(channels, axis=2), mask=mask_w)
-        return view, colour, {"K": K, "dist": dist, "width": W, "height": H}
-
-    @staticmethod
-    def _hull(ctx, sfm, views, cfg, device):
-        """Carve a coarse grid over the sparse points' box (grown by half its size on every side),
-        then a fine grid over the coarse hull's box."""
-        from . import mvs
-
-        lo = hi = None
         try:
-            import pycolmap
-
-            rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
-            pts = np.array([p.xyz for p in rec.points3D.values()], np.float64)
-            if len(pts) >= 20:
-                p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
-                ext = (p_hi - p_lo).max()
-                lo, hi = p_lo - 0.5 * ext, p_hi + 0.5 * ext
+            return sparse_points(sfm.artifact("model"))
         except (StageFailed, OSError, ValueError, RuntimeError) as exc:  # only loses the starting box
             ctx.say(f"sparse model unusable for the hull's box ({exc}); starting from the cameras")
-        if lo is None:
-            centres = np.array([v.center for v in views])
-            centre = closest_point_to_lines(centres, np.array([v.axis for v in views]))
-            half = 0.6 * float(np.mean(np.linalg.norm(centres - centre, axis=1)))
-            lo, hi = centre - half, centre + half
-        coarse = mvs.visual_hull(views, lo, hi, 64, device=device)
-        if not coarse.occupancy.any():
-            raise StageInputError("mesh: the masks' visual hull is empty; the masks and sfm poses disagree "
-                                  "(check ingest masks and sfm reprojection error)")
-        c_lo, c_hi = coarse.occupied_bounds()
-        pad = 2 * coarse.voxel
-        return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device)
-
-    @staticmethod
-    def _region_box(sfm, cfg, region=None):
-        """A full hull over the region of interest when there are no masks: the manifest's region
-        (lo, hi) when given, else the sparse points' box (2-98 % per axis, grown by a tenth)."""
-        import pycolmap
-
-        from . import mvs
-
-        if region is not None:
-            lo, hi = np.asarray(region[0], np.float64), np.asarray(region[1], np.float64)
-        else:
-            rec = pycolmap.Reconstruction(str(sfm.artifact("model")))
-            pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
-            if len(pts) < 20:
-                raise StageInputError(f"mesh: without garment masks the search region comes from the sparse points, "
-                                      f"and sfm triangulated only {len(pts)}; give cameras[].mask or region in "
-                                      "capture.yaml")
-            p_lo, p_hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
-            pad = 0.1 * (p_hi - p_lo).max()
-            lo, hi = p_lo - pad, p_hi + pad
-        voxel = float((hi - lo).max() / cfg.hull_resolution)
-        dims = np.maximum(np.ceil((hi - lo) / voxel).astype(int), 1)
-        return mvs.Hull(occupancy=np.ones((dims[2], dims[1], dims[0]), bool), lo=lo, voxel=voxel)
+            return None
 
     @staticmethod
     def _ground_truth_metrics(ctx, cfg, ids, cameras, V, Fc) -> dict:
-        from . import mvs
+        from .meshing import surface_accuracy
 
         gt_dir = ctx.capture.manifest.ground_truth
         rels = {n: f"{gt_dir}/{n}" for n in ("cameras.json", "scene.json", "mesh.ply")} if gt_dir else {}
@@ -527,48 +341,13 @@ class Mesh(Stage):
         if sim3 is None:
             ctx.skip_substep("mesh accuracy", f"only {len(common)} registered cameras have ground truth (3 needed)")
             return {}
-        s, R, t = sim3
         gt_mesh = o3d.io.read_triangle_mesh(str(ctx.input_path(rels["mesh.ply"])))
         gv, gf = np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.triangles)
-        pred = mvs.sample_surface((s * (R @ V.T)).T + t, Fc, cfg.eval_points, seed=cfg.eval_seed)
-        gt = mvs.sample_surface(gv, gf, cfg.eval_points, seed=cfg.eval_seed + 1)
-        d = mvs.surface_distances(pred, gt, 0.01 * diag, workers=max(1, ctx.threads))
+        d = surface_accuracy(V, Fc, gv, gf, sim3, 0.01 * diag, cfg.eval_points, seed=cfg.eval_seed,
+                             workers=max(1, ctx.threads))
         ctx.say(f"vs ground truth: chamfer {d['chamfer'] / diag:.4f} of the diagonal, F-score {d['fscore']:.3f} "
                 f"(precision {d['precision']:.3f}, recall {d['recall']:.3f})")
         return {"mesh.chamfer_rel": d["chamfer"] / diag, "mesh.fscore": d["fscore"],
                 "mesh.precision": d["precision"], "mesh.recall": d["recall"],
                 "mesh.accuracy_rel": d["accuracy"] / diag, "mesh.completeness_rel": d["completeness"] / diag}
 
-
-def garment_level(view) -> float:
-    """Median of the first matching channel over the view's mask (0 without a mask)."""
-    if view.mask is None or not view.mask.any():
-        return 0.0
-    return float(np.median(view.image[..., 0][view.mask]))
-
-
-def _to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:
-    """Resample an undistorted, resized depth map onto the original (distorted) pixel grid
-    (nearest neighbour, so invalid pixels never blend into valid ones)."""
-    import cv2
-    W, H = orig["width"], orig["height"]
-    us, vs = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    pts = np.stack([us.ravel(), vs.ravel()], axis=1).reshape(-1, 1, 2)
-    norm = cv2.undistortPoints(pts, orig["K"], orig["dist"]).reshape(-1, 2)
-    u = np.round(norm[:, 0] * view.K[0, 0] + view.K[0, 2]).astype(np.int64)
-    v = np.round(norm[:, 1] * view.K[1, 1] + view.K[1, 2]).astype(np.int64)
-    ok = (u >= 0) & (u < view.width) & (v >= 0) & (v < view.height)
-    out = np.zeros(H * W, np.float32)
-    out[ok] = depth[v[ok], u[ok]]
-    return out.reshape(H, W)
-
-
-def _write_ply(path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None) -> None:
-    import open3d as o3d
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    if colours is not None and len(colours) == len(vertices):
-        mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours, np.float64), 0, 1))
-    mesh.compute_vertex_normals()
-    o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, compressed=False)

@@ -24,15 +24,9 @@ import yaml
 from pipeline.cli import main
 from pipeline.manifest import Board
 from pipeline.registry import Registry
-from stages.calibrate import (
-    Calibrate,
-    CalibrateConfig,
-    GroupRefused,
-    View,
-    calibrate_group,
-    check_geometry,
-    make_board,
-)
+from stages.calibrate import Calibrate, CalibrateConfig
+from stages.calibration import GroupRefused, calibrate_group
+from stages.charuco import View, check_geometry, make_board
 
 PRESETS = Path(__file__).resolve().parents[2] / "configs"
 FOCAL_REL_TOL = 0.006  # measured max 0.0027 (tiny seeds 0-2)

@@ -144,7 +144,8 @@ def test_decode_errors_say_why(tmp_path):
 def test_background_level_and_spread_are_measured_on_the_border():
     """Hand-made brightest-shot images, 100x100, border band 4 px: a dark stage with a garment
     reaching the bottom edge, and the same garment on a grey backdrop."""
-    from stages.ingest import IngestConfig, classify_background
+    from stages.backgrounds import classify_background
+    from stages.ingest import IngestConfig
 
     cfg = IngestConfig()
     dark = np.zeros((100, 100), np.float32)
@@ -161,7 +162,8 @@ def test_background_level_and_spread_are_measured_on_the_border():
 
 
 def test_estimated_masks_fill_small_holes_and_keep_large_ones():
-    from stages.ingest import IngestConfig, estimate_mask
+    from stages.backgrounds import estimate_mask
+    from stages.ingest import IngestConfig
 
     lum = np.zeros((200, 200), np.float32)
     lum[20:180, 20:180] = 1.0

@@ -18,7 +18,8 @@ from pipeline.manifest import Board
 from pipeline.registry import Registry
 from sample_data_gen.board import BoardSpec, BoardTexture, render_board
 from sample_data_gen.rig import Camera
-from stages.calibrate import Calibrate, CalibrateConfig, View, detect_view, make_board, make_detector
+from stages.calibrate import Calibrate, CalibrateConfig
+from stages.charuco import View, detect_view, make_board, make_detector
 from stages.imaging import luminance
 
 PRESETS = Path(__file__).resolve().parents[2] / "configs"

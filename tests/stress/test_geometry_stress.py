@@ -12,8 +12,8 @@ import pytest
 
 from pipeline.errors import ManifestError, StageInputError
 from pipeline.manifest import Extrinsics, load_manifest
+from stages.frames import normalised_frame
 from stages.geometry import closest_point_to_lines, rotation_angle_deg, umeyama
-from stages.sfm import normalised_frame
 from tests.conftest import write_capture
 
 
