@@ -1,3 +1,4 @@
 """The relightable garment radiance field as a library: encoding, field, volume rendering,
-shading, training loop, light tables, image metrics and model files. The `nerf` stage trains and
-evaluates it; other stages (rendering) load its `model.pt` through `model_io.load_model`."""
+shading, training set-up and loop, light tables, image metrics, test-view evaluation and model
+files. The `nerf` stage trains and evaluates it; other stages (rendering) load its `model.pt`
+through `model_io.load_model`."""

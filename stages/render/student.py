@@ -17,8 +17,8 @@ feature texture on the mesh itself and a small MLP:
   pattern renders as with the full model, and progressive refinement can swap the student's h̄
   for the full field's pixel by pixel.
 
-Distillation: rays of the training cameras (ray cast at `scale` of their resolution), targets
-from the full field (h̄, opacity, depth, and the per-light responses under the training
+Distillation: rays of the training cameras (ray cast at `scale` of their resolution;
+`distillation_set`), targets from the full field (h̄, opacity, depth, and the per-light responses under the training
 lights); loss = feature MSE (normalised by the targets' variance) + opacity and depth MSE +
 `w_output` · MSE of √response (a perceptual-ish compression of linear light).
 """
@@ -33,7 +33,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from pipeline.errors import StageInputError
+
 from ..radiance.shading import tangent_frame
+from ..raycast import camera_rays
+from .camera_path import scaled_camera
 
 STUDENT_FORMAT = 1
 
@@ -257,6 +261,55 @@ class DistilData:
     """(R, L) visibility of the training lights."""
     responses: torch.Tensor
     """(R, L, 3) float16 per-light responses of the full field."""
+
+
+def distillation_set(model, extra: dict, caster, cams_doc: dict, cams: list, lights, scale: float, device: str,
+                     chunk: int = 16384) -> DistilData:
+    """The distillation targets: every mesh hit of the cameras `cams` at `scale` of their
+    resolution (at least 8 px a side), with the full field's features h̄, opacity, depth and
+    per-light responses under `lights` (a `LightTable`) behind their shadow rays."""
+    cols = {k: [] for k in ("origins", "dirs", "t_hit", "normals", "prim", "uv", "near", "far", "h", "acc", "depth",
+                            "vis", "resp")}
+    samples = extra["samples"] if extra.get("mesh_guided", True) else extra["uniform_samples"]
+    lt = lights.torch(device)
+    for cam_id in cams:
+        cam = cams_doc["cameras"][cam_id]
+        cam = scaled_camera(cam, max(8, round(cam["width"] * scale)), max(8, round(cam["height"] * scale)))
+        o, d = camera_rays(cam)
+        hits = caster.cast_hits(o[:1], d)
+        pix = hits["pix"]
+        if len(pix) == 0:
+            continue
+        d = d[pix]
+        o = o[pix]
+        points = o + hits["t"][:, None] * d
+        vis = caster.visibility(points, hits["normal"], lights.pos, lights.is_point, extra["shadow_offset"])
+        near, far = caster.near_far(o, d, extra["bbox_margin"])
+        cam_cols = {"origins": o, "dirs": d, "t_hit": hits["t"], "normals": hits["normal"], "near": near, "far": far}
+        for k, v in cam_cols.items():
+            cols[k].append(torch.from_numpy(np.asarray(v, np.float32)))
+        cols["prim"].append(torch.from_numpy(hits["prim"]))
+        cols["uv"].append(torch.from_numpy(hits["uv"]))
+        cols["vis"].append(torch.from_numpy(vis.astype(np.float16)))
+        with torch.no_grad():
+            for a in range(0, len(pix), chunk):
+                sl = slice(a, a + chunk)
+                rays = {k: cols[k][-1][sl].to(device) for k in ("origins", "dirs", "t_hit", "normals", "near", "far")}
+                march = model.march(rays, samples, extra["half_width"], False, extra.get("mesh_guided", True), None,
+                                    1e-4)
+                march = {k: march[k] for k in ("acc", "h", "depth")}
+                surf = model.surface(rays, march)
+                resp = model.responses(rays, march, surf, lt, torch.from_numpy(vis[sl]).to(device))["total"]
+                cols["h"].append(march["h"].float().cpu())
+                cols["acc"].append(march["acc"].float().cpu())
+                cols["depth"].append(march["depth"].float().cpu())
+                cols["resp"].append(resp.to(torch.float16).cpu())
+    if not cols["h"]:
+        raise StageInputError("no training camera sees the mesh: nothing to distil the student on")
+    cat = {k: torch.cat(v) for k, v in cols.items()}
+    rays = {k: cat[k] for k in ("origins", "dirs", "t_hit", "normals", "prim", "uv", "near", "far")}
+    return DistilData(rays=rays, h=cat["h"], acc=cat["acc"], depth=cat["depth"], vis=cat["vis"],
+                      responses=cat["resp"])
 
 
 def distil(student: Student, teacher, data: DistilData, lights: dict, steps: int, batch: int, lr: float,

@@ -38,7 +38,7 @@ import yaml
 
 from pipeline.errors import InputError
 
-from ..radiance.data import LightTable
+from ..radiance.data import LightTable, pattern_lights, pattern_matrix
 
 KEY_FIELDS = ("time", "intensity", "colour", "color", "position", "direction")
 INTERPOLATIONS = ("linear", "smooth")
@@ -154,6 +154,13 @@ class Timeline:
 
 def capture_intensities(capture) -> dict[str, np.ndarray]:
     return {lid: np.asarray(light.intensity, np.float64) for lid, light in capture.lights.items()}
+
+
+def pattern_frame(capture, pattern: str) -> FrameLights:
+    """The lights of a frame lit as the capture's light pattern `pattern` (the lights it switches
+    on, at their manifest positions, with the pattern's RGB weights)."""
+    ids = pattern_lights(capture, [pattern])
+    return FrameLights(LightTable.from_capture(capture, ids), pattern_matrix(capture, [pattern], ids)[0])
 
 
 def _number(source, key, value, minimum: float | None = None) -> float:

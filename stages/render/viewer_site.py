@@ -3,10 +3,13 @@ garment (`garment.glb`) and `viewer.json`, which tells the page what the glTF fi
 capture's cameras with their exact intrinsics, the lighting timeline, the material regions
 and swaps, and where the garment is.
 
-The page works from any static web server; `pipeline view` serves it on 127.0.0.1."""
+The page works from any static web server; `pipeline view` serves it on 127.0.0.1. A built site
+is cached under the `site_key` of what it was built from; `write_site` builds one in place or
+beside its folder and then moves it there."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from importlib import resources
@@ -87,3 +90,34 @@ def build_site(folder: Path, asset: Asset, title: str, timeline=None) -> dict:
               "export": {k: v for k, v in asset.meta.items() if k != "seconds"}, "bytes": written["bytes"]}
     (folder / "viewer.json").write_text(json.dumps(config, indent=1))
     return config
+
+
+def site_key(size: int, variants: bool, upstream: dict, lighting: Path | None) -> str:
+    """16 hex digits of a hash of what a site is built from: the texture size, the variants
+    option, the upstream output folders (the available ones, by stage name), the lighting
+    timeline file's bytes and the page's own files."""
+    h = hashlib.sha256()
+    parts = {"format": 1, "size": size, "variants": bool(variants),
+             "upstream": {k: str(v.dir) for k, v in sorted(upstream.items()) if v.available},
+             "lighting": hashlib.sha256(Path(lighting).read_bytes()).hexdigest() if lighting else None}
+    h.update(json.dumps(parts, sort_keys=True).encode())
+    page = page_dir()
+    for name in PAGE_FILES:
+        h.update((page / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def write_site(folder: Path, asset: Asset, title: str, timeline=None, staged: bool = False) -> None:
+    """`build_site` into `folder`; with `staged`, built in `FOLDER.tmp` and moved into place
+    once complete (a previous `folder` is replaced)."""
+    target = folder if not staged else folder.with_name(folder.name + ".tmp")
+    if staged:
+        shutil.rmtree(target, ignore_errors=True)
+    build_site(target, asset, title, timeline)
+    if staged:
+        shutil.rmtree(folder, ignore_errors=True)
+        target.rename(folder)
+
+
+def site_megabytes(folder: Path) -> float:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6

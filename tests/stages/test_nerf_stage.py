@@ -16,7 +16,8 @@ from pipeline.config import RunConfig
 from pipeline.errors import StageInputError
 from pipeline.manifest import load_manifest
 from pipeline.stage import StageContext, UpstreamView
-from stages.nerf import Nerf, NerfConfig, load_model, swap_material
+from stages.nerf import Nerf, NerfConfig
+from stages.radiance.model_io import load_model, swap_material
 from tests.stages.conftest import CHAIN, run_stages, stage_dir
 
 # Small and short: 8-level hash grid, 1024-ray batches, 60 steps (~70 s training on 2 cores under
