@@ -2,8 +2,8 @@
 # Sections are "run" and the stage names; `pipeline config --preset fast` lists every field.
 # Measured time and error of each preset: docs/stages.md and docs/benchmark.md.
 run: {}
-# sfm: at most 2048 SIFT features per image (photos of several megapixels give 8000-16000 at the
-# default 8192 keypoints; synthetic captures have fewer and are unchanged).
+# sfm: at most 2048 SIFT features per image, half the default's 4096 (synthetic captures have
+# fewer and are unchanged).
 sfm:
   max_features: 2048
 # mesh: a quarter-resolution depth sweep over fewer depths, a coarser volume, no refinement sweep.

@@ -16,13 +16,14 @@ assembled from, `evaluation.py` the test-view scores):
   of those responses, so each ray is supervised by all its shots at once and any new pattern,
   light position or colour can be rendered;
 - materials: one latent code per manifest material, initialised from its swatch photo's
-  statistics; a learned softmax assignment mixes them; `model_io.swap_material` replaces a region's
-  code;
+  statistics; a learned softmax assignment mixes them, supervised by the capture's material
+  regions (`regions.py`: each training pixel's white-light colour against the swatches' colour
+  mixtures, or clusters without swatches); `model_io.swap_material` replaces a region's code;
 - losses: MSE reconstruction, a texture-statistics term on 4×4 patches (gradient and per-patch
   standard-deviation matching: no pretrained weights), opacity/distortion density
   regularisation, normal agreement with the normals stage, temporal smoothness of the light
   response along the dynamic sequence's light path (its light labels only, never its images),
-  and an assignment-entropy term;
+  the assignment's cross-entropy against the region labels and an assignment-entropy term;
 - checkpoints: `model.pt` (`model_io.load_model` rebuilds it, `torch.load(weights_only=True)`); training
   state is saved every `checkpoint_every` steps in `ctx.resume_dir` (`WORK/resume/nerf-KEY/`) so that an
   interrupted run continues where it stopped; deterministic for a seed on the CPU.
@@ -33,7 +34,9 @@ ground-truth garment mask; `nerf.psnr_linear` on linear light), `nerf.lpips` (ST
 shift-tolerant AlexNet variant, weights from the stlpips-pytorch wheel, see `radiance/lpips.py`;
 skipped with the reason when not installed), `nerf.relight_psnr` on the dynamic sequence,
 `nerf.flicker`, per-material PSNR `nerf.psnr.KIND`, the training curve and how the learned
-material assignment splits the garment (`train_log.json`). The test renders integrate each pixel
+material assignment splits the garment (`train_log.json`); with ground-truth material maps,
+`nerf.region_label_accuracy` (the region labels) and `nerf.region_accuracy` (the field's strongest
+code at training rays) name the true material. The test renders integrate each pixel
 as a camera does: the mean of `pixel_supersample`² sub-pixel rays, with the silhouette's
 coverage from `edge_supersample`² rays per sub-pixel.
 """
@@ -123,6 +126,12 @@ class NerfConfig:
     """Temporal loss weight"""
     w_assign_entropy: float = option(1e-3)
     """Material entropy weight"""
+    regions: Literal["auto", "swatches", "clusters", "off"] = option("auto")
+    """Region labels' source"""
+    w_regions: float = option(0.05)
+    """Region label loss weight"""
+    region_radius: int = option(2)
+    """Region smoothing, px"""
     max_displacement_rel: float = option(0.004)
     """Max shift x diagonal; 0 off"""
     displacement_resolution: int = option(512)
@@ -151,7 +160,7 @@ class NerfConfig:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "11"
+    version = "12"
     upstream = ("ingest", "sfm", "mesh", "normals")
     optional_upstream = ("normals",)
     config_class = NerfConfig
@@ -159,7 +168,8 @@ class Nerf(Stage):
 
     def _gt_files(self, capture) -> list[str]:
         return ground_truth_files(capture, ("scene.json",), ("mask.png", "material.png"),
-                                  cameras=capture.manifest.split.test_cameras)
+                                  cameras=capture.manifest.split.test_cameras) + \
+            ground_truth_files(capture, (), ("material.png",))  # the region figures, on the training views
 
     def inputs(self, capture, config) -> StageInputs:
         m = capture.manifest
@@ -181,12 +191,13 @@ class Nerf(Stage):
     def run(self, ctx: StageContext) -> StageResult:
         # torch and the radiance modules load when a nerf runs, not when the pipeline plans: a
         # cached run stays quick.
+        import numpy as np
         import torch
         from .radiance import evaluation, prepare
         from .radiance.data import LightTable, pattern_lights, pattern_matrix
         from .radiance.field import GarmentField
         from .radiance.model_io import save_model
-        from .radiance.train import build_training_set, material_usage, train
+        from .radiance.train import build_training_set, strongest_material, train
 
         cfg: NerfConfig = ctx.config
         capture = ctx.capture
@@ -212,6 +223,7 @@ class Nerf(Stage):
         data = build_training_set(cams_doc, index, ingest_dir(ctx), caster, train_cams, train_patterns, train_lights,
                                   shadow_offset, margin, weights=weights, normals=normals,
                                   is_training=prepare.training_shot_filter(capture), progress=ctx.progress)
+        self._label_regions(ctx, cfg, index, train_cams, data)
         prep_s = time.perf_counter() - t0
         ctx.say(f"{data.n_rays} training rays from {len(train_cams)} cameras × {len(train_patterns)} patterns "
                 f"({len(train_lights.ids)} lights) in {prep_s:.1f} s; device {device}")
@@ -261,18 +273,21 @@ class Nerf(Stage):
                    prepare.render_extra(cfg, half_width, shadow_offset, margin, material_ids, frame))
         s.device = "cpu" if device == "cpu" else device
         model.to(s.device)
-        usage = dict(zip(material_ids, material_usage(model, data, s, half_width)))
+        ray_ids, strongest = strongest_material(model, data, s, half_width)
+        counts = np.bincount(strongest.numpy(), minlength=len(material_ids)) / max(1, len(strongest))
+        usage = dict(zip(material_ids, counts.tolist()))
         if len(usage) > 1 and cfg.use_material:
             top = max(usage, key=usage.get)
             if usage[top] >= 0.95:
-                # Nothing in a capture labels regions: the assignment is free and can settle on one code.
                 ctx.say(f"material assignment: code {top!r} takes {usage[top]:.1%} of the garment, so swapping "
                         "one region's code re-dresses the whole garment or nothing")
+        region_metrics = self._region_metrics(ctx, data, train_cams, ray_ids.numpy(), strongest.numpy(), material_ids)
         (ctx.out_dir / "train_log.json").write_text(json.dumps({"seconds": train_s, "prepare_seconds": prep_s,
                                                                 "material_usage": usage, "curve": result["curve"],
                                                                 "history": result["history"]}, indent=1))
         metrics = {"nerf.train_seconds": train_s, "nerf.prepare_seconds": prep_s, "nerf.train_rays": data.n_rays,
-                   "nerf.steps": cfg.steps, "nerf.samples_per_ray": cfg.samples if cfg.mesh_guided else cfg.uniform_samples}
+                   "nerf.steps": cfg.steps, "nerf.samples_per_ray": cfg.samples if cfg.mesh_guided else cfg.uniform_samples,
+                   **region_metrics}
         del data
 
         # 5. the test views
@@ -282,6 +297,92 @@ class Nerf(Stage):
         return StageResult(artifacts=artifacts, metrics=metrics)
 
     # ------------------------------------------------------------------------------------------
+
+    def _label_regions(self, ctx, cfg: NerfConfig, index: dict, train_cams: list, data) -> None:
+        """Each training ray's material region (`stages.radiance.regions`) into `data`, or the
+        reason there is none."""
+        import cv2
+        import numpy as np
+        import torch
+        from .radiance import regions as rg
+        from .radiance.prepare import training_shot_filter, white_patterns
+
+        materials = ctx.capture.manifest.materials
+        if cfg.regions == "off" or cfg.w_regions <= 0 or not cfg.use_material:
+            ctx.skip_substep("material regions", "nerf.regions is off" if cfg.regions == "off" else
+                             "w_regions is 0" if cfg.w_regions <= 0 else "use_material is off")
+            return
+        if len(materials) < 2:
+            ctx.skip_substep("material regions", "the manifest lists fewer than two materials")
+            return
+        swatches = [None] * len(materials)
+        if cfg.regions in ("auto", "swatches"):
+            for i, m in enumerate(materials):
+                img = cv2.imread(str(ctx.input_path(m.swatch)), cv2.IMREAD_COLOR) if m.swatch else None
+                swatches[i] = None if img is None else img[..., ::-1]
+            missing = [m.id for m, sw in zip(materials, swatches) if sw is None]
+            if missing and cfg.regions == "swatches":
+                raise StageInputError(f"nerf.regions=swatches needs a swatch photo for every material; none for "
+                                      f"{', '.join(missing)} (capture.yaml materials[].swatch), or set nerf.regions=auto")
+            if missing:
+                ctx.say(f"material regions from clusters, not named by fabric: no swatch for {', '.join(missing)}")
+                swatches = [None] * len(materials)
+        white = set(white_patterns(ctx.capture))
+        keep = training_shot_filter(ctx.capture)
+        views = {}
+        for cam in train_cams:
+            entry = index["cameras"][cam]
+            shots = np.load(ingest_dir(ctx) / entry["array"], mmap_mode="r")
+            colour = rg.view_colour(shots, entry["shots"], white, lambda e, c=cam: keep(c, e))
+            if colour is None:
+                continue
+            mask = cv2.imread(str(ingest_dir(ctx) / entry["mask"]), cv2.IMREAD_GRAYSCALE) > 127
+            views[cam] = (colour, mask)
+        if not views:
+            ctx.skip_substep("material regions", "no training shot under a white pattern")
+            return
+        result = rg.label_views(views, swatches, radius=cfg.region_radius, seed=cfg.seed)
+        labels, conf = rg.ray_labels(result, train_cams, data.ray_cam.numpy(), data.ray_pix.numpy())
+        data.regions, data.region_conf = torch.from_numpy(labels), torch.from_numpy(conf)
+        share = np.bincount(labels[labels >= 0], minlength=len(materials)) / max(1, int((labels >= 0).sum()))
+        ctx.say(f"material regions from {result.source} over {len(views)} views: " +
+                ", ".join(f"{m.id} {f:.0%}" for m, f in zip(materials, share)))
+
+    def _region_metrics(self, ctx, data, train_cams: list, ray_ids, strongest, material_ids: list) -> dict:
+        """With ground-truth material maps: how often the region labels (`nerf.region_label_accuracy`)
+        and the trained field's strongest code at a subsample of training rays
+        (`nerf.region_accuracy`) name the true material."""
+        import numpy as np
+
+        gt_dir = ctx.capture.manifest.ground_truth
+        if not gt_dir or f"{gt_dir}/scene.json" not in ctx.declared_inputs:
+            return {}
+        scene = json.loads(ctx.input_path(f"{gt_dir}/scene.json").read_text())
+        by_name = {v.get("name"): int(k) for k, v in scene.get("materials", {}).items()}
+        lut = np.array([by_name.get(m, -1) for m in material_ids])
+        if (lut < 0).any():
+            return {}
+        read = self._gt_reader(ctx)
+        truth = {}
+        for cam in train_cams:
+            img = read(cam, "material.png")
+            if img is not None:
+                truth[cam] = img.reshape(-1)
+        if not truth:
+            return {}
+        out = {}
+        cams = data.ray_cam.numpy()[ray_ids]
+        pix = data.ray_pix.numpy()[ray_ids]
+        true = np.array([truth[train_cams[c]][p] if train_cams[c] in truth else 0 for c, p in zip(cams, pix)])
+        sel = true > 0
+        if sel.any():
+            out["nerf.region_accuracy"] = float(np.mean(lut[strongest[sel]] == true[sel]))
+            if data.regions is not None:
+                lab = data.regions.numpy()[ray_ids]
+                known = sel & (lab >= 0)
+                if known.any():
+                    out["nerf.region_label_accuracy"] = float(np.mean(lut[lab[known]] == true[known]))
+        return out
 
     @staticmethod
     def _check_config(cfg: NerfConfig) -> None:

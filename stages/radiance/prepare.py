@@ -19,7 +19,7 @@ from .train import TrainSettings
 
 SETTINGS_KEYS = ("steps", "batch_rays", "patch", "samples", "shell_rel", "mesh_guided", "uniform_samples", "lr",
                  "lr_grid", "lr_final_ratio", "loss_space", "w_opacity", "w_distortion", "w_texture", "w_normals",
-                 "w_temporal", "w_assign_entropy", "w_saturation", "seed", "checkpoint_every", "mixed_precision")
+                 "w_temporal", "w_assign_entropy", "w_regions", "w_saturation", "seed", "checkpoint_every", "mixed_precision")
 
 
 def train_device(device: str) -> str:
@@ -43,6 +43,17 @@ def training_patterns(capture) -> list:
     """The patterns of the training shots, in manifest order."""
     shot_patterns = {s.pattern for s in capture.manifest.shots if capture.is_training_shot(s)}
     return [p for p in capture.patterns if p in shot_patterns]
+
+
+def white_patterns(capture) -> list:
+    """The patterns whose every light is white (a scalar weight or equal RGB weights), in
+    manifest order: their shots show the garment's own colour."""
+    out = []
+    for p in capture.manifest.patterns:
+        ws = list(p.weights.values())
+        if ws and all(not isinstance(w, (list, tuple)) or max(w) - min(w) <= 1e-6 for w in ws):
+            out.append(p.id)
+    return out
 
 
 def training_shot_filter(capture):

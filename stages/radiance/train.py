@@ -52,6 +52,10 @@ class TrainData:
     patterns: list
     ps_normals: torch.Tensor | None = None
     ps_conf: torch.Tensor | None = None
+    regions: torch.Tensor | None = None
+    """(R,) int64 material index of each ray's pixel from the capture's regions, −1 unknown."""
+    region_conf: torch.Tensor | None = None
+    """(R,) float confidence of that label in [0, 1]."""
 
     @property
     def n_rays(self) -> int:
@@ -140,6 +144,8 @@ class TrainSettings:
     w_normals: float = 0.02
     w_temporal: float = 0.01
     w_assign_entropy: float = 1e-3
+    w_regions: float = 0.0
+    """Weight of the cross-entropy of the material assignment against the region labels."""
     w_saturation: float = 0.0
     """Weight of the penalty on the appearance head's raw outputs beyond ±`saturation_bound`."""
     saturation_bound: float = 4.0
@@ -293,6 +299,14 @@ def training_step(model, data: TrainData, s: TrainSettings, gen, half_width: flo
             resp = model.responses(r_sub, m_sub, s_sub, pair, torch.ones(r_sub["dirs"].shape[0], 2, device=dev))
             ind = resp["indirect"].float() / pair["intensity"][None].clamp(min=1e-6)
             losses["temporal"] = s.w_temporal * ((ind[:, 1] - ind[:, 0]) ** 2).mean() / (ind.detach().mean() ** 2 + 1e-6)
+    if data.regions is not None and s.w_regions > 0 and model.spec.use_material:
+        lab = data.regions[flat].to(dev)
+        known = lab >= 0
+        if bool(known.any()):
+            a = out["surf"]["assign"].float()[known]
+            conf = data.region_conf[flat].to(dev)[known]
+            nll = -torch.log(a.gather(1, lab[known, None])[:, 0].clamp(min=1e-6))
+            losses["regions"] = s.w_regions * (conf * nll).sum() / conf.sum().clamp(min=1e-6)
     if model.spec.use_material and s.w_assign_entropy > 0:
         a = out["surf"]["assign"].float()
         losses["assign_entropy"] = s.w_assign_entropy * -(a * torch.log(a.clamp(min=1e-8))).sum(-1).mean()
@@ -381,14 +395,22 @@ def material_usage(model: GarmentField, data: TrainData, s: TrainSettings, half_
                    n_rays: int = 16384) -> list[float]:
     """Fraction of (a seeded subsample of) the training rays whose strongest material assignment
     is each code: how the learned assignment splits the garment into regions."""
+    _, top = strongest_material(model, data, s, half_width, n_rays)
+    counts = torch.bincount(top, minlength=model.spec.n_materials).float()
+    return (counts / counts.sum().clamp(min=1)).tolist()
+
+
+@torch.no_grad()
+def strongest_material(model: GarmentField, data: TrainData, s: TrainSettings, half_width: float,
+                       n_rays: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ray ids, index of the strongest material code at each) for a seeded subsample of the
+    training rays."""
     model.eval()
     ids = torch.randperm(data.n_rays, generator=torch.Generator().manual_seed(s.seed))[:n_rays]
     rays = ray_batch(data, ids, s.device)
     n = s.samples if s.mesh_guided else s.uniform_samples
     march = model.march(rays, n, half_width, False, s.mesh_guided)
-    top = model.materials(march["h"])[0].argmax(-1)
-    counts = torch.bincount(top, minlength=model.spec.n_materials).float()
-    return (counts / counts.sum().clamp(min=1)).tolist()
+    return ids, model.materials(march["h"])[0].argmax(-1).cpu()
 
 
 @torch.no_grad()

@@ -310,9 +310,9 @@ class Render(Stage):
     def build_viewer(self, capture, config: RenderConfig, upstream: dict, cache_root: Path, static: Path | None = None,
                      texture_size: str = "1k", lighting: Path | None = None, variants: bool = True,
                      say=print) -> Path:
-        """The viewer's static site for this capture's trained field: built into `static`, or
-        into `cache_root/KEY` (KEY: a hash of the upstream outputs, the options and the page's
-        own files) and reused while that is complete. Returns the site's folder."""
+        """The viewer's static site for this capture's trained field, built into `cache_root/KEY`
+        (KEY: a hash of the upstream outputs, the options and the page's own files) and reused
+        while that is complete; with `static`, copied there. Returns the site's folder."""
         from . import export as ex
         from . import viewer_site
         from .timeline import builtin_timeline, load_timeline
@@ -329,19 +329,21 @@ class Render(Stage):
                 raise UsageError(f"pipeline view needs the trained field: the {name} stage has no output "
                                  f"({getattr(view, 'reason', '') or 'never run'})")
         key = viewer_site.site_key(size, variants, upstream, lighting)
-        folder = Path(static) if static is not None else Path(cache_root) / key
-        done = folder / "viewer.json"
-        if static is None and done.is_file():
+        folder = Path(cache_root) / key
+        if (folder / "viewer.json").is_file():
             say(f"view: the site for these outputs is built ({folder})")
+        else:
+            loaded = self._load(capture, upstream, "cpu")
+            asset = self._asset(capture, config, loaded, size, variants, say)
+            if timeline is None and capture.lights:
+                caster = loaded[2]
+                timeline = builtin_timeline(capture, centre=(caster.bbox_min + caster.bbox_max) / 2)
+            viewer_site.write_site(folder, asset, capture.manifest.name, timeline, staged=True)
+            say(f"view: wrote the site to {folder} ({viewer_site.site_megabytes(folder):.1f} MB)")
+        if static is None:
             return folder
-        loaded = self._load(capture, upstream, "cpu")
-        asset = self._asset(capture, config, loaded, size, variants, say)
-        if timeline is None and capture.lights:
-            caster = loaded[2]
-            timeline = builtin_timeline(capture, centre=(caster.bbox_min + caster.bbox_max) / 2)
-        viewer_site.write_site(folder, asset, capture.manifest.name, timeline, staged=static is None)
-        say(f"view: wrote the site to {folder} ({viewer_site.site_megabytes(folder):.1f} MB)")
-        return folder
+        viewer_site.copy_site(folder, Path(static))
+        return Path(static)
 
     def score_viewer(self, capture, config: RenderConfig, upstream: dict, site: Path, fps_size=(1280, 720),
                      say=print) -> dict:

@@ -107,6 +107,18 @@ def site_key(size: int, variants: bool, upstream: dict, lighting: Path | None) -
     return h.hexdigest()[:16]
 
 
+def copy_site(built: Path, target: Path) -> None:
+    """The files of the built site `built` into `target` (created; files of the same name
+    replaced, others left), each written to a temporary name and renamed."""
+    for src in sorted(built.rglob("*")):
+        if src.is_file():
+            dst = target / src.relative_to(built)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            tmp = dst.with_name(dst.name + ".tmp")
+            shutil.copyfile(src, tmp)
+            tmp.replace(dst)
+
+
 def write_site(folder: Path, asset: Asset, title: str, timeline=None, staged: bool = False) -> None:
     """`build_site` into `folder`; with `staged`, built in `FOLDER.tmp` and moved into place
     once complete (a previous `folder` is replaced)."""

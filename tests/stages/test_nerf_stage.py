@@ -59,6 +59,9 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     usage = log["material_usage"]  # how the learned assignment splits the garment over the codes
     assert list(usage) == [mat.id for mat in load_manifest(tiny_capture).manifest.materials]
     assert sum(usage.values()) == pytest.approx(1.0) and min(usage.values()) >= 0.0
+    # the region labels from the swatches name the true material (the 60 steps are too few for
+    # the assignment to follow them: test_material_regions_and_a_swap_that_stays_in_its_region)
+    assert m["nerf.region_label_accuracy"] > 0.95
     assert list((folder / "renders").glob("*.png"))
     assert not (work / "resume").exists() or not any((work / "resume").iterdir())  # cleaned after success
     record = json.loads((folder / "_record.json").read_text())
@@ -119,6 +122,56 @@ def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     assert torch.equal(codes[0], model.codes[1].detach())
     swapped = render_view(model, cam, *args, code_override=codes)
     assert np.isfinite(swapped).all()
+
+
+def test_material_regions_and_a_swap_that_stays_in_its_region(tiny_chain, tiny_capture, tmp_path):
+    """300 steps: the learned assignment follows the region labels, and swapping one region's code
+    re-dresses that region: the pixels it changes are that material's in the ground truth. (In
+    its own work dir, the shared chain's stage folders hard-linked in: they are served cached.)"""
+    import os
+    import shutil
+
+    import cv2
+    from pipeline.manifest import load_manifest
+    from stages.radiance.data import LightTable, pattern_lights, pattern_matrix
+    from stages.radiance.train import TrainSettings, render_view
+    from stages.raycast import MeshCaster
+
+    work = tmp_path / "work"
+    for stage in CHAIN.split(","):
+        shutil.copytree(tiny_chain / "stages" / stage, work / "stages" / stage, copy_function=os.link)
+    sets = [a for item in FAST + ["nerf.steps=300", "nerf.checkpoint_every=300"] for a in ("--set", item)]
+    m = run_stages(tiny_capture, work, CHAIN + ",nerf", *sets)
+    # measured on tiny seed 0: labels 0.978, the field's strongest code 0.984 (0.35 after 60 steps)
+    assert m["nerf.region_label_accuracy"] > 0.95 and m["nerf.region_accuracy"] > 0.9
+    folder = stage_dir(work, "nerf")
+    usage = json.loads((folder / "train_log.json").read_text())["material_usage"]
+    assert max(usage.values()) < 0.6  # not one code for the whole garment
+    model, extra = load_model(folder / "model.pt")
+    capture = load_manifest(tiny_capture)
+    cams = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
+    cam = dict(cams["cam08"], width=120, height=90, fx=cams["cam08"]["fx"] / 4, fy=cams["cam08"]["fy"] / 4,
+               cx=cams["cam08"]["cx"] / 4, cy=cams["cam08"]["cy"] / 4)
+    ids = pattern_lights(capture, ["all_on"])
+    lights = LightTable.from_capture(capture, ids)
+    args = (MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply", extra["normal_smoothing"]), lights,
+            pattern_matrix(capture, ["all_on"], ids), TrainSettings(samples=extra["samples"]), extra["half_width"],
+            extra["shadow_offset"], extra["bbox_margin"])
+    image = render_view(model, cam, *args)[0]
+    scene = json.loads((tiny_capture / "ground_truth" / "scene.json").read_text())
+    true_id = {v["name"]: int(k) for k, v in scene["materials"].items()}
+    material = cv2.imread(str(tiny_capture / "ground_truth" / "views" / "cam08" / "material.png"),
+                          cv2.IMREAD_UNCHANGED)[2::4, 2::4]
+    names = model.spec.material_names
+    for region, other in (("denim", "silk"), ("silk", "denim")):
+        swapped = render_view(model, cam, *args, code_override=swap_material(model, region, other))[0]
+        changed = np.abs(swapped - image).max(-1) > 0.005  # linear; the image's maximum is about 0.37
+        truth = material == true_id[region]
+        inside, covered = np.mean(truth[changed]), np.mean(changed[truth])
+        print(f"swap {region} → {other}: {changed.sum()} px changed, {inside:.2f} inside the region, "
+              f"{covered:.2f} of the region")
+        # measured: denim 0.94 inside, 0.95 of it changed; silk 0.91 and 0.69
+        assert region in names and changed.sum() > 50 and inside > 0.8 and covered > 0.5
 
 
 def _train_data(tiny_nerf, tiny_capture, cams=("cam00", "cam03")):
