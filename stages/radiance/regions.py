@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..imaging import srgb_to_linear
+
 BRIGHTNESS_SPREAD = 0.5
 """Least spread of the log brightness within one material's cluster (shading, ≈ ×1.6)."""
 MIN_SPREAD = 0.03
@@ -33,12 +35,6 @@ def pixel_features(rgb: np.ndarray, eps: float = 1e-4) -> np.ndarray:
     """(N, 3) linear RGB → (N, 4): log(c / Σc) per channel, then log(mean c)."""
     x = np.asarray(rgb, np.float32) + np.float32(eps)
     return np.concatenate([np.log(x / x.sum(-1, keepdims=True)), np.log(x.mean(-1, keepdims=True))], -1)
-
-
-def srgb_to_linear(u8: np.ndarray) -> np.ndarray:
-    """8-bit sRGB → linear light in [0, 1] (the IEC 61966-2-1 curve)."""
-    c = np.asarray(u8, np.float64) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _kmeans(x: np.ndarray, k: int, seed: int = 0, iters: int = 30) -> np.ndarray:
@@ -139,7 +135,7 @@ def label_views(views: dict, swatches: list, radius: int = 2, brightness_weight:
     feats = {v: pixel_features(img[mask]) for v, (img, mask) in views.items()}
     k = len(swatches)
     if k and all(s is not None for s in swatches):
-        mixtures = [Mixture.fit(pixel_features(srgb_to_linear(s).reshape(-1, 3)), seed=seed) for s in swatches]
+        mixtures = [Mixture.fit(pixel_features(srgb_to_linear(np.asarray(s) / 255.0).reshape(-1, 3)), seed=seed) for s in swatches]
         first = {v: smooth_in_mask(posteriors(f, mixtures), views[v][1], radius) for v, f in feats.items()}
         centre_b = np.array([np.average(m.centres[:, 3], weights=m.weights) for m in mixtures])
         diffs = [feats[v][:, 3][p.max(1) > 0.9] - centre_b[p.argmax(1)[p.max(1) > 0.9]] for v, p in first.items()]

@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline.errors import UsageError
 
-from .export import srgb_decode
+from ..imaging import srgb_to_linear
 
 CHROMIUM_ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
                  "--disable-background-timer-throttling", "--disable-renderer-backgrounding"]
@@ -81,7 +81,7 @@ class BrowserPage:
         self.resize(width, height)
         self.call("([cam, w, s]) => { window.viewer.setShadows(s); window.viewer.setCamera(cam); "
                   "window.viewer.setPattern(w); }", [camera, weights, shadows])
-        return srgb_decode(self.screenshot().astype(np.float32) / 255.0)
+        return srgb_to_linear(self.screenshot().astype(np.float32) / 255.0)
 
     def frame_rate(self, seconds: float = 3.0) -> float:
         """Frames per second the page renders continuously (its own requestAnimationFrame loop)."""

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..imaging import linear_to_srgb, srgb_to_linear
 from ..radiance.shading import SHEEN_R
 
 SIZES = {"1k": 1024, "2k": 2048, "4k": 4096}
@@ -248,16 +249,6 @@ def pbr_maps(params: dict, frames: dict) -> dict:
             "anisotropy": np.stack([dx, dy, strength], axis=1)}
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    x = np.clip(linear, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
-def srgb_decode(encoded: np.ndarray) -> np.ndarray:
-    x = np.clip(encoded, 0.0, 1.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
-
-
 def fill_gutter(image: np.ndarray, mask: np.ndarray, passes: int = 16) -> np.ndarray:
     """Texels outside the charts take the mean of their covered neighbours, `passes` rings out
     (so that bilinear filtering and mip-maps do not bleed the background into a chart's edge);
@@ -323,9 +314,9 @@ def texture_images(maps: dict, texels: Texels) -> dict:
     mr = np.concatenate([np.zeros_like(rough), rough, np.zeros_like(rough)], axis=1)
     aniso = maps["anisotropy"].copy()
     aniso[:, :2] = aniso[:, :2] * 0.5 + 0.5
-    out = {"base_color": to_image(srgb_encode(maps["base_color"]), texels),
-           "specular_color": to_image(srgb_encode(maps["specular_color"]), texels),
-           "sheen_color": to_image(srgb_encode(maps["sheen_color"]), texels),
+    out = {"base_color": to_image(linear_to_srgb(maps["base_color"]), texels),
+           "specular_color": to_image(linear_to_srgb(maps["specular_color"]), texels),
+           "sheen_color": to_image(linear_to_srgb(maps["sheen_color"]), texels),
            "metallic_roughness": to_image(mr, texels),
            "normal": to_image(maps["normal"] * 0.5 + 0.5, texels),
            "anisotropy": to_image(aniso, texels)}
@@ -737,10 +728,10 @@ def render_asset(asset: Asset, cam: dict, weights: np.ndarray, shadow_offset: fl
     ll = np.einsum("rlc,rck->rlk", ldir, frame)
     vl = np.einsum("rc,rck->rk", -dirs, frame)[:, None, :]
     tt = lambda x: torch.from_numpy(np.ascontiguousarray(x, np.float32))  # noqa: E731
-    f0 = srgb_decode(s["specular_color"]) * 0.04 * SPECULAR_FACTOR
+    f0 = srgb_to_linear(s["specular_color"]) * 0.04 * SPECULAR_FACTOR
     with torch.no_grad():
-        rgb = brdf_cos_local(tt(srgb_decode(s["base_color"])), tt(f0), tt(a_max[:, None]), tt(a_min[:, None]),
-                             tt(srgb_decode(s["sheen_color"])), tt(ll), tt(vl)).numpy()
+        rgb = brdf_cos_local(tt(srgb_to_linear(s["base_color"])), tt(f0), tt(a_max[:, None]), tt(a_min[:, None]),
+                             tt(srgb_to_linear(s["sheen_color"])), tt(ll), tt(vl)).numpy()
     colour = np.sum(rgb * (fall * vis)[..., None] * inten[None], axis=1)
     image[hits["pix"]] = colour
     return image.reshape(h, w, 3)

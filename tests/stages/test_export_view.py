@@ -22,6 +22,7 @@ from pipeline.errors import UsageError
 from pipeline.manifest import load_manifest
 from pipeline.registry import default_registry
 from pipeline.serve import SiteServer
+from stages.imaging import linear_to_srgb, srgb_to_linear
 from stages.render import export as ex
 from tests.stages.conftest import CHAIN, run_stages, stage_dir
 from tests.stages.test_nerf_stage import FAST
@@ -91,7 +92,7 @@ def test_pbr_maps_by_hand():
     assert np.allclose(m["specular_color"][0], 0.04 / (0.04 * ex.SPECULAR_FACTOR))
     assert np.allclose(m["specular_color"][1] * 0.04 * ex.SPECULAR_FACTOR, [0.5, 0.4, 0.3])
     assert np.allclose(m["sheen_color"][1], [1.0, 0.1, 0.0])  # glTF's sheen colour stops at 1
-    assert np.allclose(ex.srgb_decode(ex.srgb_encode(np.linspace(0, 1, 11))), np.linspace(0, 1, 11), atol=1e-6)
+    assert np.allclose(srgb_to_linear(linear_to_srgb(np.linspace(0, 1, 11))), np.linspace(0, 1, 11), atol=1e-6)
 
 
 def test_fill_gutter_spreads_the_charts_outwards():
@@ -347,7 +348,9 @@ def test_material_swap_and_the_spot(page, tiny_site):
     first = page.call("window.viewer.lightIds()[0]")
     page.call("([a]) => window.viewer.setPattern({[a]: [1, 1, 1]})", [first])
     before = page.screenshot().astype(np.float32)
-    region = config["regions"][0]["name"]
+    asset = ex.read_glb(tiny_site / "garment.glb")
+    region = max(asset.regions, key=lambda r: len(r[1]))[0]  # the largest region
+    assert region in [r["name"] for r in config["regions"]]
     changed = {}
     for variant in config["variants"]:  # the region re-dressed in each material code
         page.call("([r, v]) => window.viewer.setVariant(r, v)", [region, variant["name"]])
@@ -356,7 +359,6 @@ def test_material_swap_and_the_spot(page, tiny_site):
     lit = int((before.max(axis=2) > 10).sum())
     # The short test training leaves some codes close to the trained mixture; the look whose
     # baked textures differ most must show (measured: 4 % of the lit pixels at 60 steps).
-    asset = ex.read_glb(tiny_site / "garment.glb")
     base = cv2.imdecode(np.frombuffer(asset.textures["base_color"], np.uint8), cv2.IMREAD_COLOR).astype(np.float32)
     far = max(asset.variants, key=lambda v: np.abs(cv2.imdecode(np.frombuffer(v[1]["base_color"], np.uint8),
                                                                 cv2.IMREAD_COLOR).astype(np.float32) - base).mean())[0]

@@ -69,25 +69,30 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     assert "normal agreement" not in skipped  # the normals stage's maps are used
 
 
-def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
-    from pipeline.manifest import load_manifest
+def _quarter_cam08(work, capture_dir, extra, pattern):
+    """cam08 at a quarter of its resolution, and render_view's other arguments for `pattern`."""
     from stages.radiance.data import LightTable, pattern_lights, pattern_matrix
-    from stages.radiance.train import TrainSettings, render_view
+    from stages.radiance.train import TrainSettings
     from stages.raycast import MeshCaster
+
+    capture = load_manifest(capture_dir)
+    c = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]["cam08"]
+    cam = dict(c, width=120, height=90, fx=c["fx"] / 4, fy=c["fy"] / 4, cx=c["cx"] / 4, cy=c["cy"] / 4)
+    ids = pattern_lights(capture, [pattern])
+    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply", extra["normal_smoothing"])
+    return cam, (caster, LightTable.from_capture(capture, ids), pattern_matrix(capture, [pattern], ids),
+                 TrainSettings(samples=extra["samples"]), extra["half_width"], extra["shadow_offset"],
+                 extra["bbox_margin"])
+
+
+def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
+    from stages.radiance.train import render_view
 
     work, folder, _ = tiny_nerf
     model, extra = load_model(folder / "model.pt")
     assert model.spec.material_names == [m["id"] for m in yaml.safe_load((tiny_capture / "capture.yaml").read_text())["materials"]]
-    capture = load_manifest(tiny_capture)
-    cams = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
-    cam = dict(cams["cam08"], width=120, height=90, fx=cams["cam08"]["fx"] / 4, fy=cams["cam08"]["fy"] / 4,
-               cx=cams["cam08"]["cx"] / 4, cy=cams["cam08"]["cy"] / 4)
-    ids = pattern_lights(capture, ["dyn_t000"])
-    lights = LightTable.from_capture(capture, ids)
-    W = pattern_matrix(capture, ["dyn_t000"], ids)
-    caster = MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply", extra["normal_smoothing"])
-    s = TrainSettings(samples=extra["samples"])
-    args = (caster, lights, W, s, extra["half_width"], extra["shadow_offset"], extra["bbox_margin"])
+    cam, args = _quarter_cam08(work, tiny_capture, extra, "dyn_t000")
+    caster = args[0]
     image = render_view(model, cam, *args)
     assert image.shape == (1, 90, 120, 3) and np.isfinite(image).all() and image.max() > 0
     # Anti-aliased silhouette: off it the pixels are unchanged; on it a pixel whose centre ray
@@ -132,10 +137,7 @@ def test_material_regions_and_a_swap_that_stays_in_its_region(tiny_chain, tiny_c
     import shutil
 
     import cv2
-    from pipeline.manifest import load_manifest
-    from stages.radiance.data import LightTable, pattern_lights, pattern_matrix
-    from stages.radiance.train import TrainSettings, render_view
-    from stages.raycast import MeshCaster
+    from stages.radiance.train import render_view
 
     work = tmp_path / "work"
     for stage in CHAIN.split(","):
@@ -148,15 +150,7 @@ def test_material_regions_and_a_swap_that_stays_in_its_region(tiny_chain, tiny_c
     usage = json.loads((folder / "train_log.json").read_text())["material_usage"]
     assert max(usage.values()) < 0.6  # not one code for the whole garment
     model, extra = load_model(folder / "model.pt")
-    capture = load_manifest(tiny_capture)
-    cams = json.loads((stage_dir(work, "sfm") / "cameras.json").read_text())["cameras"]
-    cam = dict(cams["cam08"], width=120, height=90, fx=cams["cam08"]["fx"] / 4, fy=cams["cam08"]["fy"] / 4,
-               cx=cams["cam08"]["cx"] / 4, cy=cams["cam08"]["cy"] / 4)
-    ids = pattern_lights(capture, ["all_on"])
-    lights = LightTable.from_capture(capture, ids)
-    args = (MeshCaster.from_ply(stage_dir(work, "mesh") / "mesh.ply", extra["normal_smoothing"]), lights,
-            pattern_matrix(capture, ["all_on"], ids), TrainSettings(samples=extra["samples"]), extra["half_width"],
-            extra["shadow_offset"], extra["bbox_margin"])
+    cam, args = _quarter_cam08(work, tiny_capture, extra, "all_on")
     image = render_view(model, cam, *args)[0]
     scene = json.loads((tiny_capture / "ground_truth" / "scene.json").read_text())
     true_id = {v["name"]: int(k) for k, v in scene["materials"].items()}

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from stages.imaging import srgb_to_linear
 from stages.radiance import regions as rg
 
 
@@ -14,11 +15,6 @@ def test_pixel_features_by_hand():
     f = rg.pixel_features(np.array([[0.5, 0.5, 0.5], [0.6, 0.3, 0.1]]), eps=0.0)
     assert np.allclose(f[0], [math.log(1 / 3)] * 3 + [math.log(0.5)])
     assert np.allclose(f[1], [math.log(0.6), math.log(0.3), math.log(0.1), math.log(1 / 3)])
-
-
-def test_srgb_to_linear_by_hand():
-    assert np.allclose(rg.srgb_to_linear(np.array([0, 10, 255])), [0.0, 10 / 255 / 12.92, 1.0])
-    assert rg.srgb_to_linear(np.array([128]))[0] == pytest.approx(((128 / 255 + 0.055) / 1.055) ** 2.4)
 
 
 def _swatch(colours, rng, size=48):
@@ -47,7 +43,7 @@ def test_swatches_name_the_regions_through_shading_and_exposure():
     mask = truth >= 0
     img = np.zeros(truth.shape + (3,))
     for k in range(3):
-        pix = rg.srgb_to_linear(sw[k]).reshape(-1, 3)
+        pix = srgb_to_linear(sw[k] / 255.0).reshape(-1, 3)
         img[truth == k] = pix[rng.integers(len(pix), size=int((truth == k).sum()))]
     shading = 0.3 * (0.7 + 0.6 * rng.random(truth.shape))[..., None]  # exposure 0.3, shading ×0.7-1.3
     r = rg.label_views({"v": (img * shading, mask)}, sw, radius=2)
