@@ -2,8 +2,8 @@
 options the CLI has, and the concrete ones (the `bash` blocks) run on a tiny capture and exit 0, in
 the order the pages give them. A command that cannot run in CI is listed in NOT_RUN with why; a new
 one must be run or listed. To fit CI, where a command names its settings (`run`, or `--preset`/
-`--set` on the line) the test adds a short nerf training and distillation (the commands that follow
-use the last run's settings), and `pipeline view` bakes 256² textures."""
+`--set` on the line) the test adds a short nerf training and distillation and a lighter evaluation (the commands
+that follow use the last run's settings), and `pipeline view` bakes 256² textures."""
 
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ PAGES = [ROOT / "README.md"] + sorted((ROOT / "docs").rglob("*.md"))
 BLOCK = re.compile(r"```(\w*)\n(.*?)```", re.S)
 OPTION = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
-SHORT = FAST + ["render.distill_steps=40", "render.full_frames=2", "render.bench_seconds=2"]
+SHORT = FAST + ["nerf.steps=30", "nerf.edge_supersample=1", "nerf.pixel_supersample=1", "render.distill_steps=40", "render.full_frames=2", "render.bench_seconds=2", "normals.iterations=2",
+                "evaluate.render_test_views=false", "evaluate.mesh_views=1", "evaluate.normal_views=1"]
 
 # concrete commands that CI does not run (matched by prefix after the substitutions), and why
 NOT_RUN = {
