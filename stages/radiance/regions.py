@@ -152,8 +152,9 @@ def label_views(views: dict, swatches: list, radius: int = 2, brightness_weight:
         mu, sd = allf.mean(0), allf.std(0) + 1e-6
         rng = np.random.default_rng(seed)
         sub = allf[rng.choice(len(allf), min(len(allf), 20000), replace=False)] if len(allf) else allf
-        lab = _kmeans((sub - mu) / sd, max(k, 1), seed)
-        centres = np.array([((sub - mu) / sd)[lab == j].mean(0) for j in np.unique(lab)])
+        z = (sub - mu) / sd
+        lab = _kmeans(z, max(k, 1), seed)
+        centres = np.array([z[lab == j].mean(0) for j in np.unique(lab)])
         post = {}
         for v, f in feats.items():
             d = (((f - mu) / sd)[:, None, :] - centres[None]) ** 2

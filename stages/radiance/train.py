@@ -391,20 +391,10 @@ def train(model: GarmentField, data: TrainData, s: TrainSettings, half_width: fl
 
 
 @torch.no_grad()
-def material_usage(model: GarmentField, data: TrainData, s: TrainSettings, half_width: float,
-                   n_rays: int = 16384) -> list[float]:
-    """Fraction of (a seeded subsample of) the training rays whose strongest material assignment
-    is each code: how the learned assignment splits the garment into regions."""
-    _, top = strongest_material(model, data, s, half_width, n_rays)
-    counts = torch.bincount(top, minlength=model.spec.n_materials).float()
-    return (counts / counts.sum().clamp(min=1)).tolist()
-
-
-@torch.no_grad()
 def strongest_material(model: GarmentField, data: TrainData, s: TrainSettings, half_width: float,
                        n_rays: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
     """(ray ids, index of the strongest material code at each) for a seeded subsample of the
-    training rays."""
+    training rays: how the learned assignment splits the garment into regions."""
     model.eval()
     ids = torch.randperm(data.n_rays, generator=torch.Generator().manual_seed(s.seed))[:n_rays]
     rays = ray_batch(data, ids, s.device)
