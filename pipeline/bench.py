@@ -119,6 +119,19 @@ SUBSTEP_POINTS = {
 """Points read from one run's sub-step metrics (the photometric-stereo estimators): time is the
 estimator's own seconds, so they form their own front."""
 
+SEED_METRICS: dict[str, tuple[tuple[str, bool], ...]] = {
+    "ingest": (("ingest.mask_iou_mean", True),),
+    "calibrate": (("calibrate.focal_rel_err", False),),
+    "sfm": (("sfm.rot_err_deg_median", False),),
+    "mesh": (("mesh.chamfer_rel", False),),
+    "normals": (("normals.mae_deg", False), ("normals.fused.{material}.mae_deg", False)),
+    "nerf": (("nerf.psnr", True), ("nerf.ssim", True), ("nerf.relight_psnr", True), ("nerf.psnr.{material}", True),
+             ("nerf.train_seconds", False)),
+    "render": (("render.student_psnr", True), ("render.student_psnr_gap_db", False)),
+}
+"""`--seeds`: the figures reported per stage over the seeds, each with whether higher is better;
+`{material}` stands for every fabric the metrics name."""
+
 SUBSTEP_PEERS = {"normals": ("estimator ls", "estimator robust")}
 """Sub-step points that are a peer and ours: plain least-squares photometric stereo (Woodham) is
 what a user would otherwise run; the peers table compares it with our robust estimator."""
@@ -536,6 +549,91 @@ def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path
     return result
 
 
+def seed_figures(runs: list[dict]) -> list[dict]:
+    """Mean and worst over seeds of each figure in SEED_METRICS: `runs` holds one entry per
+    (size, stage, seed) with its `metrics`; the worst is the highest value of a lower-is-better
+    figure and the lowest of a higher-is-better one. A figure missing on a seed is left out of
+    that seed (`seeds` lists those it has)."""
+    import re
+
+    rows = []
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for run in runs:
+        groups.setdefault((run["size"], run["stage"]), []).append(run)
+    for (size, stage), group in groups.items():
+        for pattern, higher in SEED_METRICS.get(stage, ()):
+            if "{material}" in pattern:
+                rx = re.compile("^" + re.escape(pattern).replace(re.escape("{material}"), "([a-z0-9_]+)") + "$")
+                names = sorted({k for r in group for k in r["metrics"] if rx.match(k)})
+            else:
+                names = [pattern]
+            for name in names:
+                values = {r["seed"]: r["metrics"].get(name) for r in group}
+                values = {seed: float(v) for seed, v in values.items() if _finite(v)}
+                if not values:
+                    continue
+                worst_seed = (min if higher else max)(values, key=values.get)
+                rows.append({"size": size, "stage": stage, "metric": name, "higher_is_better": higher,
+                             "seeds": sorted(values), "values": [values[k] for k in sorted(values)],
+                             "mean": sum(values.values()) / len(values), "worst": values[worst_seed],
+                             "worst_seed": worst_seed})
+    return rows
+
+
+def run_seeds(out: Path, sizes: list[str], seeds: list[int], stages: list[str] | None, preset: str, registry,
+              main: Callable, log: Callable[[str], None]) -> dict:
+    """Each stage's `preset` on a generated capture per (size, seed): the figures of SEED_METRICS
+    per seed, their mean and worst (`seed_figures`); bench.json holds them under `seeds`."""
+    out.mkdir(parents=True, exist_ok=True)
+    order = [s for s in registry.order() if s in SEED_METRICS]
+    if stages:
+        unknown = [s for s in stages if s not in registry.stages]
+        if unknown:
+            raise UsageError(f"--stages: unknown stage {unknown[0]!r}; stages: {', '.join(registry.order())}")
+        order = [s for s in order if s in stages]
+    started = time.perf_counter()
+    runs, points, infos = [], [], {}
+    for size in sizes:
+        for seed in seeds:
+            capture = out / "captures" / f"{size}-seed{seed}"
+            if not (capture / "capture.yaml").is_file():
+                log(f"generating the {size} capture of seed {seed} in {capture}")
+                done = subprocess.run([sys.executable, "-m", "pipeline", "sample", str(capture), "--size", size,
+                                       "--seed", str(seed)], capture_output=True, text=True, check=False)
+                if done.returncode != 0:
+                    raise UsageError(f"pipeline sample {capture} --size {size} --seed {seed} failed: "
+                                     f"{(done.stderr.strip().splitlines() or ['?'])[-1]}")
+            label = f"{size}-seed{seed}"
+            infos[label] = _capture_size(capture)
+            work = out / "work" / label
+            for stage in order:
+                setting = Setting(stage, f"{preset} preset", preset=preset)
+                got = run_setting(capture, work, setting, label, infos[label], registry, main, log)
+                points += got
+                if got and got[0].status != "failed":
+                    runs.append({"size": size, "stage": stage, "seed": seed, "seconds": got[0].seconds,
+                                 "metrics": got[0].metrics})
+    figures = seed_figures(runs)
+    result = {"format": BENCH_FORMAT, "mode": "seeds", "sizes": sizes, "seeds": seeds, "preset": preset,
+              "captures": infos, "seconds": round(time.perf_counter() - started, 2),
+              "points": [asdict(p) for p in points], "seed_figures": figures}
+    atomic_write_json(out / "bench.json", result)
+    return result
+
+
+def seeds_table(result: dict) -> str:
+    """A Markdown table of `--seeds`: each figure's value per seed, mean and worst."""
+    seeds = result["seeds"]
+    lines = ["| size | stage | figure | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | worst |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in seeds) + " | --- | --- |"]
+    for row in result["seed_figures"]:
+        by_seed = dict(zip(row["seeds"], row["values"]))
+        cells = " | ".join(_fmt(by_seed.get(s), ".4g") if s in by_seed else "–" for s in seeds)
+        lines.append(f"| {row['size']} | {row['stage']} | {row['metric']} | {cells} | {_fmt(row['mean'], '.4g')} | "
+                     f"{_fmt(row['worst'], '.4g')} (seed {row['worst_seed']}) |")
+    return "\n".join(lines)
+
+
 def summary_table(result: dict) -> str:
     """A Markdown table of the sweep: stage, setting, time, CPU, memory, error, on the front."""
     fronts = result["analysis"]["fronts"]
@@ -578,10 +676,15 @@ def add_command(cli, run_cli) -> None:
                        "of your own under any NAME (repeatable; the default sizes are then these names).")
     @click.option("--stages", "stages", default=None, metavar="STAGE,...", help="Only these stages' settings.")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of generated captures.")
+    @click.option("--seeds", "seeds", default=None, metavar="SEED,...",
+                  help="Instead of the sweep: each stage's --preset on a capture per seed and size, and each "
+                       "figure's mean and worst over the seeds (per material too).")
+    @click.option("--preset", "preset", default="default", show_default=True,
+                  help="With --seeds: the preset every stage runs.")
     @click.option("--no-peers", "no_peers", is_flag=True,
                   help="Do not run the peers (the plain library baselines beside each stage).")
     @click.pass_obj
-    def bench(state, quick, out, sizes, capture_opts, stages, seed, no_peers) -> None:
+    def bench(state, quick, out, sizes, capture_opts, stages, seed, seeds, preset, no_peers) -> None:
         """Time against error for named settings of every stage, beside the plain library baselines
         a user would otherwise run (peers), and scaling with capture size."""
         captures = {}
@@ -601,6 +704,19 @@ def add_command(cli, run_cli) -> None:
                                  "with --capture NAME=DIR")
         registry = state.get_registry()
         stage_list = [s.strip() for s in stages.split(",") if s.strip()] if stages else None
+        if seeds is not None:
+            try:
+                seed_list = [int(x) for x in seeds.split(",") if x.strip()]
+            except ValueError:
+                raise UsageError(f"--seeds {seeds!r}: expected comma-separated integers, e.g. --seeds 3,4,5,6,7") from None
+            if not seed_list or captures or quick:
+                raise UsageError("--seeds: give one or more seeds, without --capture or --quick (the captures "
+                                 "are generated per seed)")
+            result = run_seeds(out, size_list, seed_list, stage_list, preset, registry, run_cli,
+                               lambda m: click.echo(m, err=True))
+            click.echo(seeds_table(result))
+            click.echo(f"wrote {out / 'bench.json'} in {result['seconds']:.0f} s")
+            return
         result = run_bench(out, size_list, quick, captures, stage_list, seed, registry, run_cli,
                            lambda m: click.echo(m, err=True), peers=not no_peers)
         click.echo(summary_table(result))

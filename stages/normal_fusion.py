@@ -17,12 +17,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from . import photometric as ps
+from . import specular_ps
 
 if TYPE_CHECKING:
     from .raycast import MeshCaster
 
-ESTIMATORS = ("ls", "robust", "mesh", "fused")
+ESTIMATORS = ("ls", "robust", "lobes", "mesh", "fused")
 THRESHOLDS = (11.25, 22.5, 30.0)
+MIN_LOBE_LIGHTS = 7
+"""One-light shots a pixel needs for the lobe fit without sheen (`specular_ps`: five unknowns and
+two to spare)."""
+MIRROR_RATIO = 50.0
+"""A lobe fit whose specular weight is this many times its diffuse albedo is mirror-like (sequins,
+metal threads): there, the multi-view matching behind the mesh fails and its shadow rays are
+not trusted."""
 
 
 def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:
@@ -79,6 +87,8 @@ class ViewResult:
     seconds: dict[str, float]
     ps_mask: np.ndarray
     """(H, W) bool: robust PS made its own estimate (confidence > 0) rather than falling back."""
+    lobe_mask: np.ndarray | None = None
+    """(H, W) bool: the normal comes from the specular and sheen fit (`specular_ps`)."""
 
 
 def _fill_range(t_map: np.ndarray, have: np.ndarray, fallback: float) -> np.ndarray:
@@ -96,7 +106,7 @@ def _fill_range(t_map: np.ndarray, have: np.ndarray, fallback: float) -> np.ndar
 
 def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: MeshCaster | None,
                  lights: ps.LightSet | None, olat_index: list[int], cfg,
-                 depth: float = 1.0) -> ViewResult:
+                 depth: float = 1.0, threads: int = 1) -> ViewResult:
     """Mesh normals, LS and robust PS (when `lights` is given) and the fused map of one camera.
     `shots` is the camera's (n_shots, H, W, 3) uint16 array (/65535), `olat_index` the rows of
     its OLAT shots in the order of `lights`; `cfg` the normals stage's config (its thresholds,
@@ -149,7 +159,8 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
     conf = cfg.mesh_weight * mesh_conf
     albedo = np.zeros((n_pix, 3))
     own = np.zeros(n_pix, bool)
-    seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0}
+    seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0, "lobes": 0.0}
+    lobes = np.zeros(n_pix, bool)
     if lights is not None:
         offset = cfg.shadow_offset * caster.diagonal if caster is not None else 0.0
         rows = np.asarray(olat_index)
@@ -174,6 +185,7 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
             t2 = time.perf_counter()
             normal = np.zeros((len(obs), 3))
             rconf = np.zeros(len(obs))
+            rused = np.zeros(len(obs), np.int32)
             ralb = np.zeros((len(obs), 3))
             for part, prior in ((mesh_sl, True), (~mesh_sl, False)):
                 if not part.any():
@@ -187,21 +199,30 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
                     first = np.where(rob.confidence[:, None] > 0, rob.normal, fallback)
                     rob = ps.ps_robust(obs[part], l[part], irr[part], valid[part], prior=first,
                                        view=view[sl][part], specular_cos=spec_cos, fallback=fallback, **robust_kw)
-                normal[part], rconf[part], ralb[part] = rob.normal, rob.confidence, rob.albedo
+                normal[part], rconf[part], ralb[part], rused[part] = rob.normal, rob.confidence, rob.albedo, rob.used
             t3 = time.perf_counter()
+            out["ls"][sl] = ls.normal
+            out["robust"][sl] = normal
+            lobe = np.zeros(len(obs), bool)
+            own[sl] = rconf > 0
+            if cfg.specular:
+                normal, rconf, ralb, lobe = fit_lobes(obs, l, irr, valid, view[sl], mesh_n[sl], mesh_sl, normal,
+                                                      rconf, ralb, rused, cfg, threads)
+            t4 = time.perf_counter()
             seconds["ls"] += t1 - t0
             seconds["shadows"] += t2 - t1
             seconds["robust"] += t3 - t2
-            out["ls"][sl] = ls.normal
-            out["robust"][sl] = normal
+            seconds["lobes"] += t4 - t3
+            out["lobes"][sl] = normal
+            lobes[sl] = lobe
             fused, fconf = ps.fuse_normals(normal, rconf, mesh_n[sl], mesh_conf[sl], cfg.mesh_weight,
-                                           cfg.deviation_deg)
+                                           cfg.deviation_deg, trust_ps=lobe)
             out["fused"][sl] = fused
             conf[sl] = fconf
             albedo[sl] = ralb
-            own[sl] = rconf > 0
     else:
         out["fused"] = mesh_n
+        out["lobes"] = mesh_n
     maps = {}
     for name, values in out.items():
         full = np.zeros((h * w, 3))
@@ -213,8 +234,62 @@ def process_view(cam: dict, mask: np.ndarray, shots: np.ndarray | None, caster: 
     alb_map[flat] = albedo
     own_map = np.zeros(h * w, bool)
     own_map[flat] = own
+    lobe_map = np.zeros(h * w, bool)
+    lobe_map[flat] = lobes
     return ViewResult(fg=fg, normals=maps, fused_conf=conf_map.reshape(h, w), albedo=alb_map.reshape(h, w, 3),
-                      seconds=seconds, ps_mask=own_map.reshape(h, w))
+                      seconds=seconds, ps_mask=own_map.reshape(h, w), lobe_mask=lobe_map.reshape(h, w))
+
+
+def lobe_candidates(obs: np.ndarray, l: np.ndarray, irr: np.ndarray, valid: np.ndarray, normal: np.ndarray,
+                    albedo: np.ndarray, conf: np.ndarray, used: np.ndarray, cfg) -> np.ndarray:
+    """(N,) bool: pixels the Lambertian fit does not explain, for the specular and sheen fit: robust
+    PS's confidence under `cfg.specular_conf`, its fit resting on no more than `cfg.min_lights`
+    observations (`used`), or `cfg.specular_highlights` or more unshadowed observations (saturated
+    ones included) more than three noise scales (`noise_floor` · albedo, at least `dark_level`)
+    above what its normal and albedo predict."""
+    s = ps.reduce_observations(obs, irr)
+    rho = albedo.mean(axis=1)
+    pred = rho[:, None] * np.maximum(np.einsum("nkc,nc->nk", l, normal), 0.0)
+    e_min = np.where(irr > ps.EPS, irr, np.inf).min(axis=-1)
+    floor = np.maximum(cfg.noise_floor * rho[:, None], cfg.dark_level / np.where(np.isfinite(e_min), e_min, 1.0))
+    saturated = (obs >= cfg.saturation).any(axis=-1)
+    high = valid & (saturated | (s - pred > 3.0 * floor))
+    return (conf < cfg.specular_conf) | (used <= cfg.min_lights) | (high.sum(axis=1) >= cfg.specular_highlights)
+
+
+def fit_lobes(obs, l, irr, valid, view, mesh_n, on_mesh, normal, conf, albedo, used, cfg, threads: int = 1):
+    """Replace robust PS's normal, confidence and albedo by the specular and sheen fit
+    (`specular_ps.ps_specular`) on the `lobe_candidates` pixels, searched around the mesh normal
+    (robust PS's where the mesh is missed); pixels the shadow rays leave with too few lights are
+    fitted with every light and keep that fit where it is mirror-like (`MIRROR_RATIO`). Returns
+    (normal, confidence, albedo, fitted mask)."""
+    pick = np.flatnonzero(lobe_candidates(obs, l, irr, valid, normal, albedo, conf, used, cfg))
+    fitted = np.zeros(len(obs), bool)
+    if len(pick) == 0:
+        return normal, conf, albedo, fitted
+    prior = np.where(on_mesh[pick, None], mesh_n[pick], normal[pick])
+    kw = {"saturation": cfg.saturation, "sheen_roughness": cfg.sheen_roughness or None, "abs_noise": cfg.dark_level,
+          "ref_std_deg": cfg.specular_ref_std_deg, "min_lights": cfg.min_lights, "threads": threads}
+    fit = specular_ps.ps_specular(obs[pick], l[pick], irr[pick], valid[pick], view=view[pick], prior=prior,
+                                  fallback=normal[pick], **kw)
+    # Where the mesh's shadow rays leave too few lights for the fit, fit with every light, and keep
+    # that fit where it is mirror-like: glinting sequins defeat the multi-view matching, so there
+    # the mesh (and the shadows it casts) is what is wrong, not the lights that visibly reach them.
+    again = np.flatnonzero((fit.confidence == 0) & ~valid[pick].all(axis=1))
+    if len(again):
+        sub = pick[again]
+        refit = specular_ps.ps_specular(obs[sub], l[sub], irr[sub], None, view=view[sub], prior=prior[again],
+                                        fallback=normal[sub], **kw)
+        mirror = refit.specular.mean(axis=1) >= MIRROR_RATIO * refit.albedo.mean(axis=1)
+        keep = again[mirror]
+        for name in ("normal", "confidence", "albedo"):
+            getattr(fit, name)[keep] = getattr(refit, name)[mirror]
+    take = fit.confidence > 0
+    idx = pick[take]
+    normal, conf, albedo = normal.copy(), conf.copy(), albedo.copy()
+    normal[idx], conf[idx], albedo[idx] = fit.normal[take], fit.confidence[take], fit.albedo[take]
+    fitted[idx] = True
+    return normal, conf, albedo, fitted
 
 
 def depth_without_mesh(cam: dict, lights: ps.LightSet | None) -> float:
@@ -259,6 +334,7 @@ class NormalErrors:
         self.errors: dict[str, dict[str, list[np.ndarray]]] = {e: {} for e in ESTIMATORS}
         self.errors.update({"ps_pixels.ls": {}, "ps_pixels.robust": {}})
         self.own_counts: dict[str, list[int]] = {}
+        self.lobe_counts: dict[str, list[int]] = {}
         self.gt_pixels = 0
         self.covered = 0
 
@@ -270,8 +346,9 @@ class NormalErrors:
         self.covered += int(inside.sum())
         mats = g["material"][inside] if g["material"] is not None else np.zeros(int(inside.sum()), int)
         own = view.ps_mask[inside]
+        lobe = view.lobe_mask[inside] if view.lobe_mask is not None else np.zeros(len(own), bool)
         for name in estimators:
-            if name in ("ls", "robust") and not with_ps:
+            if name in ("ls", "robust", "lobes") and not with_ps:
                 continue
             est = ps.normalize(view.normals[name][inside] @ g["to_gt"].T)
             err = ps.angular_error_deg(est, g["normal"][inside])
@@ -286,6 +363,9 @@ class NormalErrors:
                         self.own_counts.setdefault(group, [0, 0])
                         self.own_counts[group][0] += int((sel & own).sum())
                         self.own_counts[group][1] += int(sel.sum())
+                        self.lobe_counts.setdefault(group, [0, 0])
+                        self.lobe_counts[group][0] += int((sel & lobe).sum())
+                        self.lobe_counts[group][1] += int(sel.sum())
 
     def metrics(self) -> dict[str, float | None]:
         """`normals.coverage`, the PS-pixel fractions and every error statistic (the fused map's
@@ -294,6 +374,9 @@ class NormalErrors:
         for group, (n_own, n_all) in self.own_counts.items():
             key = "normals.ps_pixels.fraction" if group == "all" else f"normals.ps_pixels.{group}.fraction"
             metrics[key] = n_own / n_all if n_all else None
+        for group, (n_lobe, n_all) in self.lobe_counts.items():
+            key = "normals.lobes.fraction" if group == "all" else f"normals.lobes.{group}.fraction"
+            metrics[key] = n_lobe / n_all if n_all else None
         for name, groups in self.errors.items():
             for group, parts in groups.items():
                 stats = error_stats(np.concatenate(parts)) if parts else {}

@@ -8,8 +8,10 @@ every light (a shadow ray per light). Two estimators run on the OLAT observation
 (`stages.photometric`; a view's pass is `stages.normal_fusion.process_view`): classic least
 squares (Woodham; every light) as the baseline, and a robust one that drops shadowed, dark and
 saturated observations and lights near the mirror direction, then reweights by residual (Tukey)
-against highlights, glints and sheen. The fused normal is the confidence-weighted mean of the
-robust PS normal and the mesh normal.
+against highlights, glints and sheen. Where that Lambertian fit is unsure, a third estimator fits
+specular (GGX) and sheen lobes beside the Lambertian term (`stages.specular_ps`): the glints of
+sequins and the sheen of velvet then say where the surface points instead of misleading the
+fit. The fused normal is the confidence-weighted mean of the PS normal and the mesh normal.
 
 Photometric stereo needs the lights in the cameras' frame, so it runs only when sfm put the poses
 in the manifest's stage frame (`frame.kind == "stage"`); otherwise, and for captures with a single
@@ -25,14 +27,17 @@ image units: exposure and the 1/π of the BRDF are not removed; 0 where PS did n
 Metrics with ground truth (normals rotated into the ground-truth frame by the Sim3 that maps the
 sfm camera centres onto the true ones), over the garment mask: `normals.{mae_deg, median_deg,
 pct_below_11_25, pct_below_22_5, pct_below_30}` for the fused map, the same under
-`normals.EST.` and `normals.EST.MATERIAL.` for EST in ls, robust, mesh, fused (robust and ls
-fall back to the mesh normal where robust PS abstains), `normals.ps_pixels.{ls,robust}[.MATERIAL]`
-on only the pixels where robust PS made its own estimate (`normals.ps_pixels[.MATERIAL].fraction`
-of them), `normals.coverage`, and the seconds spent in each estimator.
+`normals.EST.` and `normals.EST.MATERIAL.` for EST in ls, robust, lobes (robust with the lobe
+fits), mesh, fused (robust and ls fall back to the mesh normal where robust PS abstains),
+`normals.lobes[.MATERIAL].fraction` of the pixels the lobe fit replaced,
+`normals.ps_pixels.{ls,robust}[.MATERIAL]` on only the pixels where robust PS made its own
+estimate (`normals.ps_pixels[.MATERIAL].fraction` of them), `normals.coverage`, and the seconds
+spent in each estimator.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 
@@ -44,8 +49,8 @@ from pipeline.stage import Stage, StageContext, StageInputs, StageResult
 
 from .cameras import posed_cameras
 from .ground_truth import NORMAL_FILES, REFERENCE_FILE, ground_truth_files, material_kinds, normal_references
-from .normal_fusion import (ESTIMATORS, NormalErrors, depth_without_mesh, manifest_lights, olat_shots, process_view,
-                            write_view_maps)
+from .normal_fusion import (ESTIMATORS, MIN_LOBE_LIGHTS, NormalErrors, depth_without_mesh, manifest_lights,
+                            olat_shots, process_view, write_view_maps)
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,16 @@ class NormalsConfig:
     """Mesh weight in fusion"""
     deviation_deg: float = option(15.0)
     """Fusion falloff, deg; 0 off"""
+    specular: bool = option(True)
+    """Fit glint and sheen lobes"""
+    specular_conf: float = option(0.7)
+    """Lobe fit below this PS conf."""
+    specular_highlights: int = option(2)
+    """Lobe fit from N highlights"""
+    specular_ref_std_deg: float = option(10.0)
+    """Lobe-fit confidence scale, deg"""
+    sheen_roughness: float = option(0.5)
+    """Sheen lobe roughness; 0 off"""
     grazing_cos: float = option(0.2)
     """Mesh confidence ramp (cos)"""
     self_prior: bool = option(True)
@@ -90,7 +105,7 @@ class NormalsConfig:
 
 class Normals(Stage):
     name = "normals"
-    version = "4"
+    version = "5"
     upstream = ("ingest", "sfm", "mesh")
     optional_upstream = ("mesh",)
     config_class = NormalsConfig
@@ -132,12 +147,18 @@ class Normals(Stage):
             ctx.skip_substep("mesh normals and shadow rays", f"{why}; photometric stereo runs alone")
         elif ps_reason:
             ctx.skip_substep("photometric stereo", ps_reason + "; the output is the mesh normals")
+        if cfg.specular and ps_reason is None:
+            most = max((len(olat_shots(capture, e["shots"])) for e in index["cameras"].values()), default=0)
+            if most < MIN_LOBE_LIGHTS:
+                ctx.skip_substep("specular and sheen lobes", f"the cameras have at most {most} one-light shots; the "
+                                 f"lobe fit needs {MIN_LOBE_LIGHTS} or more (five unknowns and two to spare)")
+                cfg = dataclasses.replace(cfg, specular=False)
         estimators = ESTIMATORS if caster is not None else tuple(e for e in ESTIMATORS if e != "mesh")
         out_dir = ctx.out_dir / "normals"
         out_dir.mkdir()
         gt = self._ground_truth(ctx, cameras, frame_kind)
         tally = NormalErrors()
-        seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0}
+        seconds = {"ls": 0.0, "robust": 0.0, "shadows": 0.0, "lobes": 0.0}
         listing = {}
         ps_views = 0
         for cam_id, entry in ctx.progress(index["cameras"].items(), total=len(index["cameras"]), desc="views"):
@@ -162,7 +183,7 @@ class Normals(Stage):
             if caster is None and lights is None:
                 continue  # neither a mesh nor photometric stereo: nothing to write for this camera
             view = process_view(cam, mask, shots, caster, lights, [o[0] for o in olat], cfg,
-                                depth=depth_without_mesh(cam, lights))
+                                depth=depth_without_mesh(cam, lights), threads=max(1, ctx.threads))
             ps_views += lights is not None
             for k in seconds:
                 seconds[k] += view.seconds[k]
@@ -179,6 +200,7 @@ class Normals(Stage):
             metrics["normals.ls.seconds"] = seconds["ls"]
             metrics["normals.robust.seconds"] = seconds["robust"]
             metrics["normals.shadow_rays.seconds"] = seconds["shadows"]
+            metrics["normals.lobes.seconds"] = seconds["lobes"]
         if gt is None and not capture.manifest.ground_truth:
             ctx.skip_substep("normal accuracy", "the capture has no ground truth")
         elif gt is not None and tally.gt_pixels:

@@ -303,21 +303,32 @@ def normalize(v: np.ndarray, fallback=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 def fuse_normals(ps_normal: np.ndarray, ps_conf: np.ndarray, mesh_normal: np.ndarray, mesh_conf: np.ndarray,
-                 mesh_weight: float = 0.2, deviation_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                 mesh_weight: float = 0.2, deviation_deg: float = 0.0,
+                 trust_ps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Confidence-weighted fusion of photometric and mesh normals (any shape (..., 3)):
     n = normalise(c_ps · n_ps + mesh_weight · c_mesh · n_mesh). Confident photometric normals carry
     the fine folds and weave; where photometric stereo is unsure (shadowed, dark, glinting,
     ill-conditioned) the mesh takes over. With `deviation_deg` > 0 the PS confidence is also
     divided by 1 + (θ / deviation_deg)², θ the angle between the two normals (weighted by the
     mesh's confidence): PS normals far from the surface's shape are more likely biased (sheen,
-    glints) than detail. Confidence: 1 − (1 − c_ps)(1 − mesh_weight · c_mesh)."""
+    glints) than detail. Where `trust_ps` (bool, the shape of `ps_conf`) is True the fall-off
+    divides the mesh's weight instead: normals from a fit that models the glints and sheen
+    (`specular_ps`) are kept where they leave a mesh that is wrong there (sequins defeat the
+    multi-view matching behind it).
+    Confidence: 1 − (1 − c_ps)(1 − mesh_weight · c_mesh)."""
     a = np.clip(np.nan_to_num(ps_conf), 0.0, 1.0)[..., None]
+    mc = np.clip(np.nan_to_num(mesh_conf), 0.0, 1.0)[..., None]
+    b = mesh_weight * mc
     if deviation_deg > 0:
         theta = angular_error_deg(np.nan_to_num(ps_normal), np.nan_to_num(mesh_normal))[..., None]
         gate = 1.0 / (1.0 + (theta / deviation_deg) ** 2)
-        mc = np.clip(np.nan_to_num(mesh_conf), 0.0, 1.0)[..., None]
-        a = a * (mc * gate + (1.0 - mc))
-    b = mesh_weight * np.clip(np.nan_to_num(mesh_conf), 0.0, 1.0)[..., None]
+        gated_ps = a * (mc * gate + (1.0 - mc))
+        if trust_ps is None:
+            a = gated_ps
+        else:
+            trust = np.asarray(trust_ps, bool)[..., None]
+            a = np.where(trust, a, gated_ps)
+            b = np.where(trust, b * gate, b)
     fused = a * np.nan_to_num(ps_normal) + b * np.nan_to_num(mesh_normal)
     fallback_dir = np.where(b > 0, mesh_normal, ps_normal)
     out = np.where(np.linalg.norm(fused, axis=-1, keepdims=True) > 1e-6, fused, fallback_dir)

@@ -484,7 +484,8 @@ def normals_section(ev: Evaluation) -> Section:
         if published:  # a real benchmark's figures for the same object, beside ours
             ours = view.metrics
             rows = [[f"ours: {name}", round(float(ours[f"normals.{key}.mae_deg"]), 2)]
-                    for key, name in (("ls", "least squares"), ("robust", "robust"), ("fused", "fused"))
+                    for key, name in (("ls", "least squares"), ("robust", "robust"),
+                                      ("lobes", "robust with specular and sheen lobes"), ("fused", "fused"))
                     if ours.get(f"normals.{key}.mae_deg") is not None]
             rows += [[f"published: {key.removesuffix('_mae_deg').replace('_', ' ')}", round(float(value), 2)]
                      for key, value in published.items() if isinstance(value, (int, float))]

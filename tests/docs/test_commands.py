@@ -36,6 +36,8 @@ SHORT = FAST + ["nerf.steps=30", "nerf.edge_supersample=1", "nerf.pixel_supersam
 NOT_RUN = {
     "pipeline bench --quick --out": "tests/pipeline/test_bench.py runs the quick bench and checks what it writes",
     "pipeline bench --out /tmp/bench --sizes tiny,small": "every setting on small: hours on 2 cores",
+    "pipeline bench --seeds 3,4,5,6,7 --sizes small": "five small captures generated and run: about an hour on "
+                                                      "2 cores; tests/pipeline/test_bench.py runs --seeds on tiny",
     "pipeline bench --capture tiny=": "every mesh setting on tiny, several minutes; the bench's capture option is "
                                       "tested in tests/pipeline/test_bench.py",
     "pipeline bench --quick --stages sfm --capture fountain=": "needs photos from pipeline init in /tmp/fountain; "

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from pipeline.bench import QUICK_SETTINGS, Point, fit_power_law, pareto_front, peer_comparison
+from pipeline.bench import QUICK_SETTINGS, Point, fit_power_law, pareto_front, peer_comparison, seed_figures
 from pipeline.cli import main
 from pipeline.registry import default_registry
 
@@ -153,3 +153,43 @@ def test_bench_rejects_bad_options(tmp_path, capsys):
     assert "--sizes: unknown size 'huge'" in capsys.readouterr().err
     assert main(["bench", "--capture", f"tiny={tmp_path}", "--out", str(tmp_path)], registry=default_registry()) == 2
     assert "capture.yaml not found" in capsys.readouterr().err
+
+
+def test_seed_figures_mean_and_worst_by_hand():
+    runs = [{"size": "small", "stage": "normals", "seed": 3,
+             "metrics": {"normals.mae_deg": 5.0, "normals.fused.cotton.mae_deg": 1.5, "normals.fused.sequins.mae_deg": 9.0}},
+            {"size": "small", "stage": "normals", "seed": 4,
+             "metrics": {"normals.mae_deg": 4.0, "normals.fused.cotton.mae_deg": 2.5, "normals.fused.sequins.mae_deg": None}},
+            {"size": "small", "stage": "normals", "seed": 5,
+             "metrics": {"normals.mae_deg": 6.0, "normals.fused.cotton.mae_deg": 2.0, "normals.fused.sequins.mae_deg": 11.0}},
+            {"size": "small", "stage": "nerf", "seed": 3, "metrics": {"nerf.psnr": 30.0, "nerf.psnr.silk": 31.0}},
+            {"size": "small", "stage": "nerf", "seed": 4, "metrics": {"nerf.psnr": 28.0, "nerf.psnr.silk": 33.0}}]
+    rows = {(r["stage"], r["metric"]): r for r in seed_figures(runs)}
+    mae = rows[("normals", "normals.mae_deg")]
+    assert mae["mean"] == pytest.approx(5.0) and mae["worst"] == 6.0 and mae["worst_seed"] == 5  # lower is better
+    assert mae["seeds"] == [3, 4, 5] and mae["values"] == [5.0, 4.0, 6.0]
+    cotton = rows[("normals", "normals.fused.cotton.mae_deg")]
+    assert cotton["mean"] == pytest.approx(2.0) and cotton["worst"] == 2.5 and cotton["worst_seed"] == 4
+    sequins = rows[("normals", "normals.fused.sequins.mae_deg")]  # missing on seed 4: left out there
+    assert sequins["seeds"] == [3, 5] and sequins["mean"] == pytest.approx(10.0) and sequins["worst"] == 11.0
+    psnr = rows[("nerf", "nerf.psnr")]  # higher is better: the worst is the lowest
+    assert psnr["mean"] == pytest.approx(29.0) and psnr["worst"] == 28.0 and psnr["worst_seed"] == 4
+    assert rows[("nerf", "nerf.psnr.silk")]["worst"] == 31.0
+    assert ("nerf", "nerf.ssim") not in rows  # no seed has it
+
+
+def test_bench_over_seeds_through_the_runner(tiny_capture, tmp_path, capsys):
+    """`--seeds` generates a capture per seed unless one is there: the tiny capture (seed 0) stands
+    in for seed 0's, so only the runner and the table are exercised here."""
+    (tmp_path / "captures").mkdir()
+    (tmp_path / "captures" / "tiny-seed0").symlink_to(tiny_capture, target_is_directory=True)
+    code = main(["bench", "--seeds", "0", "--sizes", "tiny", "--stages", "ingest", "--out", str(tmp_path)],
+                registry=default_registry())
+    assert code == 0
+    result = json.loads((tmp_path / "bench.json").read_text())
+    assert result["mode"] == "seeds" and result["seeds"] == [0] and result["preset"] == "default"
+    (row,) = result["seed_figures"]
+    assert row["metric"] == "ingest.mask_iou_mean" and row["seeds"] == [0] and row["mean"] == row["worst"] > 0.9
+    assert "| tiny | ingest | ingest.mask_iou_mean |" in capsys.readouterr().out
+    assert main(["bench", "--seeds", "x", "--out", str(tmp_path)], registry=default_registry()) == 2
+    assert "--seeds 'x': expected comma-separated integers" in capsys.readouterr().err

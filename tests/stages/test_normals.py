@@ -71,6 +71,11 @@ def test_tiny_normals_within_tolerance(tiny_normals):
     for kind in ("cotton", "silk", "velvet"):
         assert m[f"normals.ps_pixels.robust.{kind}.mae_deg"] < 0.8 * m[f"normals.ps_pixels.ls.{kind}.mae_deg"]
     assert m["normals.robust.seconds"] > 0 and m["normals.ls.seconds"] > 0
+    # tiny has six lights: too few for the specular and sheen lobes, which the stage says.
+    assert m["normals.lobes.fraction"] == 0 and m["normals.lobes.mae_deg"] == m["normals.robust.mae_deg"]
+    notes = json.loads((stage_dir(tiny_normals[0], "normals") / "_record.json").read_text())["notes"]
+    assert any(n["skipped"] == "specular and sheen lobes" and "at most 6 one-light shots" in n["reason"]
+               for n in notes)
 
 
 def test_outputs_are_consistent(tiny_normals, tiny_capture):

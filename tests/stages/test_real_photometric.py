@@ -33,13 +33,16 @@ def cat(tmp_path_factory):
 def test_robust_photometric_stereo_beats_least_squares_on_the_real_cat(cat):
     """Least squares on this subset is 8.24° by the corpus's own check (tools/check_diligent.py, an
     independent numpy script); the published figure on the full object is 8.41°. Robust: 6.26°
-    (published robust methods 6.1-7.2° on the full object)."""
+    (published robust methods 6.1-7.2° on the full object). With the specular and sheen lobes
+    fitted where the Lambertian fit is unsure (16 % of the pixels): 6.08°."""
     _, work = cat
     metrics = json.loads((stage_dir(work, "normals") / "_record.json").read_text())["metrics"]
     assert metrics["normals.coverage"] == 1.0 and metrics["normals.ps_pixels.fraction"] > 0.99
     assert metrics["normals.ls.mae_deg"] == pytest.approx(8.24, abs=0.15)
     assert metrics["normals.robust.mae_deg"] < metrics["normals.ls.mae_deg"] - 1.5
     assert metrics["normals.robust.mae_deg"] < 6.6
+    assert 0.05 < metrics["normals.lobes.fraction"] < 0.5
+    assert metrics["normals.fused.mae_deg"] == metrics["normals.lobes.mae_deg"] < metrics["normals.robust.mae_deg"] - 0.1
 
 
 def test_the_report_puts_the_published_figures_beside_ours(cat):
