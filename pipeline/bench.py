@@ -495,6 +495,20 @@ def plot(result: dict, out: Path) -> list[Path]:
     return files
 
 
+def _generate(capture: Path, size: str, seed: int, log: Callable[[str], None]) -> None:
+    """`pipeline sample CAPTURE --size SIZE --seed SEED` unless CAPTURE has a manifest, in a child
+    process: a spawned stage inherits its parent's peak RSS (Linux keeps ru_maxrss across fork +
+    exec), so the bench process must stay small."""
+    if (capture / "capture.yaml").is_file():
+        return
+    log(f"generating the {size} capture of seed {seed} in {capture}")
+    done = subprocess.run([sys.executable, "-m", "pipeline", "sample", str(capture), "--size", size,
+                           "--seed", str(seed)], capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise UsageError(f"pipeline sample {capture} --size {size} --seed {seed} failed: "
+                         f"{(done.stderr.strip().splitlines() or ['?'])[-1]}")
+
+
 def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path], stages: list[str] | None,
               seed: int, registry, main: Callable, log: Callable[[str], None], peers: bool = True) -> dict:
     """Generate (or reuse) a capture per size, run the settings and each stage's peers, write
@@ -514,15 +528,7 @@ def run_bench(out: Path, sizes: list[str], quick: bool, captures: dict[str, Path
         capture = captures.get(size)
         if capture is None:
             capture = out / "captures" / size
-            if not (capture / "capture.yaml").is_file():
-                # in a child process: a spawned stage inherits its parent's peak RSS (Linux keeps
-                # ru_maxrss across fork + exec), so the bench process must stay small
-                log(f"generating the {size} capture in {capture}")
-                done = subprocess.run([sys.executable, "-m", "pipeline", "sample", str(capture), "--size", size,
-                                       "--seed", str(seed)], capture_output=True, text=True, check=False)
-                if done.returncode != 0:
-                    raise UsageError(f"pipeline sample {capture} --size {size} failed: "
-                                     f"{(done.stderr.strip().splitlines() or ['?'])[-1]}")
+            _generate(capture, size, seed, log)
         infos[size] = _capture_size(capture)
         work = out / "work" / size
         todo = settings if k == 0 else list({s.stage: s for s in reversed(settings)}.values())[::-1]
@@ -596,13 +602,7 @@ def run_seeds(out: Path, sizes: list[str], seeds: list[int], stages: list[str] |
     for size in sizes:
         for seed in seeds:
             capture = out / "captures" / f"{size}-seed{seed}"
-            if not (capture / "capture.yaml").is_file():
-                log(f"generating the {size} capture of seed {seed} in {capture}")
-                done = subprocess.run([sys.executable, "-m", "pipeline", "sample", str(capture), "--size", size,
-                                       "--seed", str(seed)], capture_output=True, text=True, check=False)
-                if done.returncode != 0:
-                    raise UsageError(f"pipeline sample {capture} --size {size} --seed {seed} failed: "
-                                     f"{(done.stderr.strip().splitlines() or ['?'])[-1]}")
+            _generate(capture, size, seed, log)
             label = f"{size}-seed{seed}"
             infos[label] = _capture_size(capture)
             work = out / "work" / label
