@@ -139,10 +139,10 @@ def _serve(argv: list[str], cwd: Path) -> None:
             except OSError:
                 time.sleep(0.5)
         assert page is not None and "<html" in page.lower(), f"pipeline view never served a page: {proc.poll()}"
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/garment.glb", timeout=10) as r:
-            assert r.read(4) == b"glTF"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/garment.glb", timeout=30) as r:
+            assert r.read()[:4] == b"glTF"  # read it all: a client that hangs up mid-file makes the server log a reset
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=90)
         assert proc.returncode == 0, out
     finally:
         if proc.poll() is None:
