@@ -97,10 +97,15 @@ def light_geometry(lights: LightSet, points: np.ndarray) -> tuple[np.ndarray, np
     return dirs, irradiance, np.where(point, dist, np.inf)
 
 
+def channel_ratio(obs: np.ndarray, irradiance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """obs_c / E_c per light and channel (0 where the channel gets no light) and that lit mask."""
+    lit = irradiance > EPS
+    return np.where(lit, obs / np.where(lit, irradiance, 1.0), 0.0), lit
+
+
 def reduce_observations(obs: np.ndarray, irradiance: np.ndarray) -> np.ndarray:
     """Per light one scalar s_k = mean over lit channels of obs_c / E_c (= ρ̄ · n·l for Lambertian)."""
-    lit = irradiance > EPS
-    ratio = np.where(lit, obs / np.where(lit, irradiance, 1.0), 0.0)
+    ratio, lit = channel_ratio(obs, irradiance)
     count = lit.sum(axis=-1)
     return np.where(count > 0, ratio.sum(axis=-1) / np.maximum(count, 1), 0.0)
 
@@ -178,8 +183,7 @@ def _finish(m, s, l, w, lam_min, used, obs, irradiance, fallback, noise_floor, r
     confidence = np.where(ok, 1.0 / (1.0 + (std_deg / ref_std_deg) ** 2), 0.0)
     # Per-channel albedo from the normal: ρ_c = Σ w (n·l) obs_c/E_c / Σ w (n·l)².
     shade = np.clip(_project(l, normal), 0.0, None)
-    lit = irradiance > EPS
-    ratio = np.where(lit, obs / np.where(lit, irradiance, 1.0), 0.0)
+    ratio, lit = channel_ratio(obs, irradiance)
     wc = w[..., None] * lit
     num = np.einsum("nkc,nk->nc", wc * ratio, shade)
     den = np.einsum("nkc,nk->nc", wc, shade * shade)

@@ -85,10 +85,23 @@ def candidates(centres: list[np.ndarray], offsets: np.ndarray) -> np.ndarray:
     return ps.normalize(np.concatenate(out, axis=1))
 
 
-def ggx(cos_h: np.ndarray, alpha: float) -> np.ndarray:
-    """Isotropic GGX normal distribution D(θ_h) = α² / (π ((α² − 1) cos²θ_h + 1)²)."""
+def ggx(cos_h: np.ndarray, alpha) -> np.ndarray:
+    """Isotropic GGX normal distribution D(θ_h) = α² / (π ((α² − 1) cos²θ_h + 1)²); `alpha` a
+    number or an array that broadcasts against `cos_h`."""
+    return ggx_cos2(cos_h * cos_h, alpha)
+
+
+def ggx_cos2(cos2: np.ndarray, alpha, out: np.ndarray | None = None) -> np.ndarray:
+    """`ggx` from cos²θ_h, written into `out` (an array of cos2's shape) if given: the candidate
+    search evaluates it for every roughness over (pixels × normals × lights)."""
     a2 = alpha * alpha
-    return a2 / (np.pi * ((a2 - 1.0) * cos_h * cos_h + 1.0) ** 2)
+    if out is None:
+        out = np.array((a2 - 1.0) * cos2)
+    else:
+        np.multiply(a2 - 1.0, cos2, out=out)
+    out += 1.0
+    np.square(out, out=out)
+    return np.divide(a2 / np.pi, out, out=out)
 
 
 def charlie(cos_h: np.ndarray, r: float) -> np.ndarray:
@@ -184,12 +197,9 @@ def fit_candidates(n, s, w, l, h, v, alphas, sheen_roughness):
     cos2 = cos_h * cos_h
     scale = inv4nv * lit
     best = None
+    g = np.empty_like(cos2)
     for index, alpha in enumerate(alphas):
-        a2 = alpha * alpha
-        g = (a2 - 1.0) * cos2
-        g += 1.0
-        np.square(g, out=g)
-        np.divide(a2 / np.pi, g, out=g)
+        ggx_cos2(cos2, alpha, out=g)
         g *= scale
         A[(1, 1)] = _wsum(g * g, w)
         A[(0, 1)] = _wsum(g * diffuse, w)
@@ -320,10 +330,8 @@ def _colours(obs, irr, l, h, v, normal, roughness, ok, s, noise, rel_noise, shee
     if n_pix == 0:
         return out[0], out[1], out[2]
     diffuse, cos_h, lit, inv4nv, sheen = lobe_bases(normal[:, None, :], l, h, v, sheen_roughness)
-    a2 = np.maximum(roughness, 1e-3)[:, None, None] ** 2
-    g = np.where(lit, a2 / (np.pi * ((a2 - 1.0) * cos_h * cos_h + 1.0) ** 2) * inv4nv, 0.0)
-    lit_c = irr > ps.EPS
-    ratio = np.where(lit_c, obs / np.where(lit_c, irr, 1.0), 0.0)
+    g = np.where(lit, ggx(cos_h, np.maximum(roughness, 1e-3)[:, None, None]) * inv4nv, 0.0)
+    ratio, lit_c = ps.channel_ratio(obs, irr)
     w = ok / (rel_noise * np.abs(s) + noise) ** 2
     bases = [diffuse[:, 0], g[:, 0]] + ([sheen[:, 0]] if sheen is not None else [])
     for c in range(3):
