@@ -127,8 +127,11 @@ def _serve(argv: list[str], cwd: Path) -> None:
     port = 18765 + os.getpid() % 1000
     env = dict(os.environ, BROWSER="true")
     exe = Path(sys.executable).with_name("pipeline")  # the installed console script
+    # SIGINT's default restored in the child: a test session started in the background by a
+    # non-interactive shell ignores SIGINT, and the server would inherit that and never stop.
     proc = subprocess.Popen([str(exe), *argv, "--port", str(port)], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline, page = time.monotonic() + 240, None
         while time.monotonic() < deadline and proc.poll() is None:
