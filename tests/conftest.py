@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import copy
+import signal
 from pathlib import Path
 
 import pytest
 import yaml
+
+
+def interruptible_child() -> None:
+    """`preexec_fn` for a child the test stops with SIGINT: restores SIGINT's default. A test
+    session started in the background by a non-interactive shell ignores SIGINT, a child inherits
+    that, and Python then installs no KeyboardInterrupt handler, so Ctrl-C never reaches it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def base_manifest() -> dict:

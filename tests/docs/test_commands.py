@@ -22,6 +22,7 @@ import pytest
 
 from pipeline.cli import cli, main
 from pipeline.registry import default_registry
+from tests.conftest import interruptible_child
 from tests.stages.test_nerf_stage import FAST
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -127,11 +128,9 @@ def _serve(argv: list[str], cwd: Path) -> None:
     port = 18765 + os.getpid() % 1000
     env = dict(os.environ, BROWSER="true")
     exe = Path(sys.executable).with_name("pipeline")  # the installed console script
-    # SIGINT's default restored in the child: a test session started in the background by a
-    # non-interactive shell ignores SIGINT, and the server would inherit that and never stop.
     proc = subprocess.Popen([str(exe), *argv, "--port", str(port)], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=interruptible_child)
     try:
         deadline, page = time.monotonic() + 240, None
         while time.monotonic() < deadline and proc.poll() is None:

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from pipeline.cli import main
+from tests.conftest import interruptible_child
 from tests.pipeline.toy_stages import toy_registry
 
 REPO = Path(__file__).resolve().parents[2]
@@ -18,12 +19,9 @@ REPO = Path(__file__).resolve().parents[2]
 
 def start_toy_cli(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    # Restore SIGINT's default in the child: a test session started in the background by a
-    # non-interactive shell ignores SIGINT, the child would inherit that, and Python then installs
-    # no KeyboardInterrupt handler (the Ctrl-C test failed that way under `nohup pytest &`).
     return subprocess.Popen([sys.executable, "-m", "tests.pipeline.toy_cli", *args], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=interruptible_child)
 
 
 def wait_for(path: Path, timeout: float = 60.0) -> None:
