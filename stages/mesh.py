@@ -2,8 +2,9 @@
 TSDF fusion (open3d) and clean-up (pymeshlab).
 
 Per registered camera: the shots of the best-lit lighting pattern(s) shared by every camera
-are undistorted (OpenCV) and resized to `depth_scale`; a visual hull carved from the masks
-bounds each pixel's depth search; a sweep of `num_depths` hypotheses behind the hull's front
+are undistorted (OpenCV) and resized to `depth_scale`; a visual hull carved from the masks (a
+voxel outside the masks of up to `hull_reject_rel` of the views stays) bounds each pixel's depth
+search; a sweep of `num_depths` hypotheses behind the hull's front
 surface is scored by ZNCC against `num_sources` neighbouring views; depths that neighbouring
 depth maps confirm are fused into a TSDF whose zero surface is meshed. Only observed voxels are
 meshed, so the thin two-sided cloth stays an open sheet (no Poisson closing into a blob).
@@ -11,13 +12,15 @@ Without garment masks (ingest found a lit background) the sparse points' box, gr
 stands in for the hull: each ray searches all its depth inside the box, and there is no hull fill.
 A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
 that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
-in where the second leaves pixels unseen.
+in where the second leaves pixels unseen; where the result still leaves garment pixels unseen,
+the hull's walls stand in (behind a cap, for dark pixels, the hull's far wall: the inside of a
+collar seen from above).
 
 Outputs: `mesh.ply` (cleaned, decimated to `target_faces`, in the sfm frame: metric when sfm
 used the manifest's stage frame), `mesh_preview.ply` (`preview_faces`), `depth/CAM.npy`
 (float32 camera-z depth in sfm units at every pixel of the original, distorted image; 0 =
 invalid; the refined depths when the refinement ran) and `mesh.json` (frame, units, sizes, what
-the refinement kept). With ground truth: `mesh.chamfer_rel`,
+the refinement kept and what the fills added). With ground truth: `mesh.chamfer_rel`,
 `mesh.fscore` (at 1 % of the ground-truth bounding-box diagonal), precision and recall, after a
 Sim3 that maps the sfm camera centres onto the true ones.
 """
@@ -88,6 +91,8 @@ class MeshConfig:
     """Agreement, rel. depth"""
     hull_resolution: int = option(160)
     """Hull voxels, long side"""
+    hull_reject_rel: float = option(0.05)
+    """Kept if carved by ≤ x views"""
     mask_dilate_px: int = option(3)
     """Mask dilation, px"""
     voxel_rel: float = option(0.005)
@@ -112,7 +117,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "7"
+    version = "9"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -225,7 +230,8 @@ class Mesh(Stage):
         refinement: dict = {"scale": cfg.refine_scale, "applied": False}
         if cfg.refine_scale > 0:
             refined = meshing.refine_mesh(ingest.dir, index, cameras, ids, patterns, cfg, V, Fc, diag, centre, device,
-                                          say=ctx.say, progress=ctx.progress)
+                                          say=ctx.say, progress=ctx.progress,
+                                          hull=None if unmasked or not cfg.hull_fill else hull)
             if refined is not None:
                 V, Fc, C, n_fused, depth_views, depth_maps, stats = refined
                 refinement.update(applied=True, **stats)
@@ -275,6 +281,8 @@ class Mesh(Stage):
             problems.append("num_sources and top_k must be at least 1")
         if not 0 <= cfg.dark_rel < 1:
             problems.append(f"dark_rel={cfg.dark_rel} (0 ≤ dark_rel < 1)")
+        if not 0 <= cfg.hull_reject_rel < 0.5:
+            problems.append(f"hull_reject_rel={cfg.hull_reject_rel} (0 ≤ hull_reject_rel < 0.5)")
         if cfg.max_hole_rel < 0:
             problems.append(f"max_hole_rel={cfg.max_hole_rel} (at least 0)")
         if cfg.voxel_rel <= 0 or cfg.depth_range_rel <= 0:

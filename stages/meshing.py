@@ -9,6 +9,7 @@ library module, not a stage).
 - `fuse_and_clean`: TSDF fusion and pymeshlab clean-up;
 - `hull_fill`: the hull's side walls where the fused surface leaves garment pixels unseen;
 - `refine_mesh`: the second, narrow sweep around the first mesh at `refine_scale`, fused again;
+- `unseen_fill`: what stands in where the refined mesh leaves garment pixels unseen;
 - `to_original_grid`, `write_ply`: depth maps back on the original image grid, and the mesh file;
 - `surface_accuracy`: Chamfer distance and F-score against a ground-truth mesh.
 
@@ -102,7 +103,8 @@ def sparse_points(model_dir) -> np.ndarray:
 def carve_hull(views, cfg, device, points: np.ndarray | None = None) -> mvs.Hull:
     """Carve a coarse grid over the sparse `points`' box (2-98 % per axis, grown by half its size
     on every side; around the cameras' meeting point when there are fewer than 20 points or
-    none), then a fine grid of `hull_resolution` over the coarse hull's box. Raises
+    none), then a fine grid of `hull_resolution` over the coarse hull's box; a voxel outside the
+    masks of up to `hull_reject_rel` of the views (rounded down) stays. Raises
     StageInputError when the masks carve everything away."""
     lo = hi = None
     if points is not None and len(points) >= 20:
@@ -114,13 +116,14 @@ def carve_hull(views, cfg, device, points: np.ndarray | None = None) -> mvs.Hull
         centre = closest_point_to_lines(centres, np.array([v.axis for v in views]))
         half = 0.6 * float(np.mean(np.linalg.norm(centres - centre, axis=1)))
         lo, hi = centre - half, centre + half
-    coarse = mvs.visual_hull(views, lo, hi, 64, device=device)
+    max_reject = int(cfg.hull_reject_rel * len(views))
+    coarse = mvs.visual_hull(views, lo, hi, 64, device=device, max_reject=max_reject)
     if not coarse.occupancy.any():
         raise StageInputError("mesh: the masks' visual hull is empty; the masks and sfm poses disagree "
                               "(check ingest masks and sfm reprojection error)")
     c_lo, c_hi = coarse.occupied_bounds()
     pad = 2 * coarse.voxel
-    return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device)
+    return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device, max_reject=max_reject)
 
 
 def region_hull(cfg, region=None, points: np.ndarray | None = None) -> mvs.Hull:
@@ -179,22 +182,24 @@ def fuse_and_clean(views, depths, colours, cfg, voxel_rel: float, diag: float):
 
 def hull_fill(views, hull_fronts: list[np.ndarray], V: np.ndarray, Fc: np.ndarray) -> list[np.ndarray]:
     """Per view, the hull's side-wall depth where the fused mesh (V, Fc) leaves a garment pixel
-    unseen (`mvs.hull_side_fill`), 0 elsewhere."""
+    unseen (`mvs.hull_wall_fill`'s side map), 0 elsewhere."""
     from .raycast import MeshCaster
 
     fused = MeshCaster(V, Fc)
-    return [mvs.hull_side_fill(v, near, fused) for v, near in zip(views, hull_fronts)]
+    return [mvs.hull_wall_fill(v, near, fused)[0] for v, near in zip(views, hull_fronts)]
 
 
 def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns: list[str], cfg,
                 V: np.ndarray, Fc: np.ndarray, diag: float, centre: np.ndarray, device,
-                say=print, progress=lambda it, **k: it):
+                say=print, progress=lambda it, **k: it, hull: mvs.Hull | None = None):
     """Sweep a narrow range around the first mesh at `refine_scale`, fuse what neighbours
-    confirm at `refine_voxel_rel`, and let the first mesh stand in where the new one leaves a
-    view's garment pixels unseen. Returns the new mesh, its fused face count, the views and
-    refined depth maps at refinement resolution, and the fractions of garment pixels kept by
-    the sweep and filled from the first mesh; None (the first mesh stays) when nothing was
-    refined."""
+    confirm at `refine_voxel_rel`, let the first mesh stand in (but not on dark pixels) where the
+    new one leaves a view's garment pixels unseen and fuse again; where that still leaves pixels
+    unseen, the visual `hull`'s walls and the first mesh on dark pixels stand in (`unseen_fill`;
+    `hull` None: not this second fill), fused once more. Returns the new mesh, its fused face
+    count, the views and refined depth maps at refinement resolution, and the fractions of garment
+    pixels kept by the sweep, filled from the first mesh and filled by the second fill; None (the
+    first mesh stays) when nothing was refined."""
     from .raycast import MeshCaster
 
     t0 = time.perf_counter()
@@ -232,20 +237,83 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
     if len(F2) == 0:
         say("refined fusion is empty; the first mesh stays")
         return None
-    # Where the refined mesh leaves a garment pixel unseen, the first mesh (with its hull fill)
-    # stands in, as the hull did for the first mesh.
     second = MeshCaster(V2, F2)
-    # Not below the dark level, as in the sweeps: the inside of a collar seen from above is that
-    # dark, and the first mesh fused there gave it a wrong surface (normals 30° off).
-    fills = [np.where((p > 0) & (mvs.mesh_depth(v, second) == 0)
-                      & (v.image[..., 0] >= cfg.dark_rel * garment_level(v)), p, 0).astype(np.float32)
-             for v, p in zip(views, priors)]
+    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device)[0] for v, p in zip(views, priors)]
     n_fill = sum(int((f > 0).sum()) for f in fills)
     if n_fill:
         say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface; "
             "the first mesh stands in there")
         V2, F2, C2, n_fused = fuse([np.where(f > 0, f, d).astype(np.float32) for f, d in zip(fills, refined)])
-    return V2, F2, C2, n_fused, views, refined, {"kept": kept / max(masked, 1), "filled": n_fill / max(masked, 1)}
+    n_wall = 0
+    if hull is not None:
+        # What the fused mesh still leaves unseen: the hull's walls, and the first mesh on dark pixels.
+        third = MeshCaster(V2, F2)
+        more = [unseen_fill(v, p, third, hull, cfg.dark_rel * garment_level(v), device,
+                            garment=undilated_mask(v, cfg.mask_dilate_px * cfg.refine_scale))[0]
+                for v, p in zip(views, priors)]
+        n_wall = sum(int(((m > 0) & (f == 0)).sum()) for m, f in zip(more, fills))
+        if n_wall:
+            fills = [np.where(m > 0, m, f) for m, f in zip(more, fills)]
+            say(f"coverage fill: {n_wall / max(masked, 1):.1%} of garment pixels still saw no surface; the hull's "
+                "walls stand in there (its far wall behind a dark cap), or the first mesh on dark pixels")
+            V2, F2, C2, n_fused = fuse([np.where(f > 0, f, d).astype(np.float32) for f, d in zip(fills, refined)])
+        else:
+            say("coverage fill: every garment pixel of every view sees the fused surface")
+    return V2, F2, C2, n_fused, views, refined, {"kept": kept / max(masked, 1), "filled": n_fill / max(masked, 1),
+                                                 "hull_filled": n_wall / max(masked, 1)}
+
+
+def undilated_mask(view, dilate_px: float) -> np.ndarray:
+    """`view.mask` shrunk back by the `dilate_px` (in the view's pixels) it was grown by before
+    carving: the garment itself, not the band around it (dark background that a fill must not
+    cover)."""
+    import cv2
+
+    r = int(round(dilate_px))
+    if r <= 0:
+        return view.mask.copy()
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.erode(view.mask.astype(np.uint8), k) > 0
+
+
+def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_level: float, device,
+                band_px: int = 9, garment: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Depths (0 elsewhere) for `view`'s garment pixels the mesh `fused` (a `raycast.MeshCaster`)
+    misses, and how many came from the hull's walls. Without a `hull`: the `prior` depth (the first
+    mesh) where it has one, except on dark pixels (`view.image[..., 0]` below `dark_level`). With
+    it: dark pixels whose ray enters the hull through a cap take the hull's far wall
+    (`mvs.hull_wall_fill`): the inside of a collar seen from above is that dark, the first mesh fused
+    there is wrong (normals 30° off) and the cap is a lid over the opening; the other pixels take
+    the prior, dark or not, and where it misses too the side wall. The hull is traced only over
+    the missed pixels and a `band_px` band around them (where its lead over the mesh is measured).
+    Only `garment` pixels are filled (default: `view.mask`)."""
+    miss = mvs.mesh_depth(view, fused) == 0
+    if view.mask is not None:
+        miss &= view.mask
+    if garment is not None:
+        miss &= garment
+    dark = view.image[..., 0] < dark_level
+    fill = np.where(miss & (prior > 0), prior, 0).astype(np.float32)
+    if hull is None:
+        fill[dark] = 0
+        return fill, 0
+    if not miss.any():
+        return fill, 0
+    import cv2
+
+    k = 2 * band_px + 1
+    band = cv2.dilate(miss.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    if view.mask is not None:
+        band &= view.mask
+    traced = replace(view, mask=band)
+    # Quarter-voxel steps: whole-voxel steps in the depth map tilt its normals at every step.
+    near, far = mvs.hull_depth_bounds(traced, hull, device=device, step_voxels=0.25)
+    side, cap = mvs.hull_wall_fill(traced, near, fused, hull_far=far)
+    lid = miss & dark & (cap > 0)
+    fill = np.where(lid, cap, fill)
+    walls = lid | (miss & (fill == 0) & (side > 0))
+    fill = np.where(miss & (fill == 0) & (side > 0), side, fill).astype(np.float32)
+    return fill, int(walls.sum())
 
 
 def to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:

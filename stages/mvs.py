@@ -13,6 +13,7 @@ The pieces, in the order the stage uses them:
 - `consistency_filter`: keep depths that agree with neighbouring views' depth maps;
 - `fuse_tsdf`: integrate the filtered depth maps into an open3d TSDF and extract a mesh;
 - `clean_mesh`, `decimate`: pymeshlab clean-up and quadric decimation;
+- `hull_wall_fill`: the hull's walls where the fused mesh leaves garment pixels unseen;
 - `sample_surface`, `surface_distances`: point sampling and Chamfer / F-score for evaluation.
 
 Torch runs the numeric loops on `default_device()` (CUDA when present, else the CPU).
@@ -120,11 +121,14 @@ class Hull:
 
 
 def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: int,
-                device: torch.device | None = None, min_seen: float = 0.2) -> Hull:
+                device: torch.device | None = None, min_seen: float = 0.2, max_reject: int = 0) -> Hull:
     """Carve the box [lo, hi] (longest side split into `resolution` voxels) with the views'
-    masks: a voxel stays when every view that sees it (in front, inside its image) has it inside
-    its mask, and at least a `min_seen` fraction of the views (and 2) see it, so that space
-    outside most frusta is not left standing."""
+    masks: a voxel stays when at most `max_reject` of the views that see it (in front, inside
+    their image) have it outside their mask, and at least a `min_seen` fraction of the views (and
+    2) see it, so that space outside most frusta is not left standing. A `max_reject` of 1 or more
+    keeps what one view's mask wrongly leaves out (a dark inside of a collar taken for
+    background) at the price of a looser hull where only that many views carve; never beyond the
+    box of the voxels no view carves, so the hull's extent is the strict one."""
     device = device or default_device()
     lo = np.asarray(lo, np.float64)
     hi = np.asarray(hi, np.float64)
@@ -134,8 +138,9 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
     gz, gy, gx = torch.meshgrid(zs, ys, xs, indexing="ij")
     pts = torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)
     pts = (pts + 0.5) * voxel + torch.as_tensor(lo, dtype=torch.float32, device=device)
-    alive = torch.arange(len(pts), device=device)  # voxels no view has carved yet
+    alive = torch.arange(len(pts), device=device)  # voxels not yet carved by more than max_reject views
     seen = torch.zeros(len(pts), dtype=torch.int32, device=device)
+    rejected = torch.zeros(len(pts), dtype=torch.int32, device=device)
     for v in views:
         R, t, K = (torch.as_tensor(a, dtype=torch.float32, device=device) for a in (v.R, v.t, v.K))
         mask = torch.as_tensor(np.ascontiguousarray(v.mask), device=device).reshape(-1)
@@ -145,13 +150,20 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
         uv = torch.round(uv).long()
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < v.width) & (uv[:, 1] >= 0) & (uv[:, 1] < v.height)
         flat = torch.where(ok, uv[:, 1] * v.width + uv[:, 0], torch.zeros_like(uv[:, 0]))
-        keep = ~ok | mask[flat]
         seen[alive] += ok.int()
-        alive = alive[keep]
+        rejected[alive] += (ok & ~mask[flat]).int()
+        alive = alive[rejected[alive] <= max_reject]
+    enough = seen >= max(2, int(np.ceil(min_seen * len(views))))
     inside = torch.zeros(len(pts), dtype=torch.bool, device=device)
     inside[alive] = True
-    inside &= seen >= max(2, int(np.ceil(min_seen * len(views))))
-    occ = inside.reshape(int(dims[2]), int(dims[1]), int(dims[0])).cpu().numpy()
+    occ = (inside & enough).reshape(int(dims[2]), int(dims[1]), int(dims[0])).cpu().numpy()
+    if max_reject > 0:  # not beyond the box of what no view carves: the hull's extent stays
+        strict = np.argwhere(((rejected == 0) & enough).reshape(occ.shape).cpu().numpy())
+        box = np.zeros_like(occ)
+        if len(strict):
+            (z0, y0, x0), (z1, y1, x1) = strict.min(axis=0), strict.max(axis=0) + 1
+            box[z0:z1, y0:y1, x0:x1] = True
+        occ &= box
     return Hull(occupancy=occ, lo=lo, voxel=voxel)
 
 
@@ -419,27 +431,36 @@ def mesh_depth(view: View, caster) -> np.ndarray:
     return z
 
 
-def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5) -> np.ndarray:
-    """Depths (camera z; 0 elsewhere) from the visual hull's front surface `hull_near` for the
-    view's garment pixels whose ray misses the fused mesh (`fused`, a `raycast.MeshCaster`
-    built once for all views) altogether, where
-    the hull's surface there is a side wall: its normal's component along the world's up (+z)
-    axis is under `max_up` in magnitude.
+def hull_wall_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5,
+                   hull_far: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Depths (camera z; 0 elsewhere) from the visual hull for the view's garment pixels whose ray
+    misses the fused mesh (`fused`, a `raycast.MeshCaster`) altogether, as two maps:
 
-    The hull is a fallback where matching found no surface at all, as on a dark sequinned hem
-    cut by the image border. Its side walls are carved by the silhouettes of a ring of cameras
-    and lie close to a convex cloth; its caps over openings (a neckline seen from above) are
-    never tangent to a ring camera's rays and would close the opening with a lid.
+    - side: where the ray enters the hull (`hull_near`) through a side wall, whose normal's
+      component along the world's up (+z) axis is under `max_up` in magnitude, the hull's front
+      surface there;
+    - cap: where it enters through a cap (any other face) and `hull_far` is given, the hull's far
+      surface, where that ray leaves it again (all 0 without `hull_far`).
 
-    The hull stands in front of the cloth, so the fill is moved back by the median lead of the
-    view's side-wall pixels that do see the fused surface (none when fewer than 20 do)."""
+    The side walls are carved by the silhouettes of a ring of cameras and lie close to a convex
+    cloth: the fallback where matching found no surface at all, as on a dark sequinned hem cut by
+    the image border. A cap over an opening (a neckline seen from above) is never tangent to a ring
+    camera's rays and would close the opening with a lid; the ray through it goes on to the cloth
+    on the opening's far side (the inside of the collar's back), which the hull's far wall bounds.
+    Whether a cap is a lid or the cloth itself (a shoulder seen from above) the hull cannot tell:
+    the caller decides which pixels take the cap map.
+
+    The hull stands in front of the cloth, so the side fill is moved back, and the cap fill
+    forward, by the median lead of the view's side-wall pixels that do see the fused surface
+    (none when fewer than 20 do)."""
     h, w = view.height, view.width
     ok = hull_near > 0
     if view.mask is not None:
         ok &= view.mask
-    out = np.zeros((h, w), np.float32)
+    side_out = np.zeros((h, w), np.float32)
+    cap_out = np.zeros((h, w), np.float32)
     if not ok.any():
-        return out
+        return side_out, cap_out
     dirs = (view.R.T @ _pixel_rays(view, "cpu").numpy()).T.reshape(h, w, 3)  # world, camera z = 1
     # Hull normals from its depth map: cross product of the back-projected neighbours.
     pts = view.center + hull_near[..., None] * dirs
@@ -455,22 +476,34 @@ def hull_side_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
     n = np.cross(du, dv)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     side = valid & (np.abs(n[..., 2]) < max_up)
-    if not side.any():
-        return out
-    idx = np.nonzero(side.reshape(-1))[0]
+    cap = valid & ~side
+    if hull_far is None:
+        cap &= False
+    else:
+        cap &= hull_far > hull_near
+    use = side | cap
+    if not use.any():
+        return side_out, cap_out
+    idx = np.nonzero(use.reshape(-1))[0]
     d = dirs.reshape(-1, 3)[idx]
     norm = np.linalg.norm(d, axis=1)
     hit = fused.cast(view.center[None], d / norm[:, None])
     seen, miss = hit["hit"], ~hit["hit"]
     near = hull_near.reshape(-1)[idx]
+    is_side = side.reshape(-1)[idx]
     # Dilated silhouettes and voxel steps put the hull in front of the cloth: where a side-wall
     # pixel does see the fused surface, that lies a median `behind` deeper.
     behind = 0.0
-    if seen.sum() >= 20:
-        behind = max(float(np.median(hit["t"][seen] / norm[seen] - near[seen])), 0.0)
-    flat = out.reshape(-1)
-    flat[idx[miss]] = near[miss] + behind
-    return out
+    lead = seen & is_side
+    if lead.sum() >= 20:
+        behind = max(float(np.median(hit["t"][lead] / norm[lead] - near[lead])), 0.0)
+    pick = miss & is_side
+    side_out.reshape(-1)[idx[pick]] = near[pick] + behind
+    if hull_far is not None:
+        far = hull_far.reshape(-1)[idx]
+        pick = miss & ~is_side
+        cap_out.reshape(-1)[idx[pick]] = np.maximum(far[pick] - behind, near[pick])
+    return side_out, cap_out
 
 
 # -- evaluation ---------------------------------------------------------------------------------

@@ -127,6 +127,7 @@ def test_the_refinement_sweep_says_what_it_kept_and_turns_off(tiny_mesh, tiny_ca
     info = json.loads((folder / "mesh.json").read_text())
     assert info["refinement"]["applied"] and info["refinement"]["scale"] == 1.0
     assert 0.3 < info["refinement"]["kept"] <= 1 and 0 <= info["refinement"]["filled"] < 0.5
+    assert 0 <= info["refinement"]["hull_filled"] < 0.1  # the coverage fill: a few pixels at most
     work = tmp_path / "work"
     shutil.copytree(chain, work, ignore=shutil.ignore_patterns("mesh", "normals"))
     m = run_stages(tiny_capture, work, STAGES, "--set", "mesh.refine_scale=0")

@@ -194,6 +194,30 @@ def test_visual_hull_and_depth_bounds_of_a_sphere(sphere_rig):
     assert np.all(far[on] > depths[0][on])
 
 
+
+def test_visual_hull_keeps_what_up_to_max_reject_masks_leave_out(sphere_rig):
+    # One view's mask loses a disc of the sphere (a dark patch taken for background): strict
+    # carving cuts a tunnel through the sphere along that view's rays; with one rejection allowed
+    # the tunnel stays filled, and outside the sphere the other eleven views still carve.
+    views, _ = sphere_rig
+    import cv2
+
+    holed = [mvs.View(v.K, v.R, v.t, v.width, v.height, mask=v.mask.copy()) for v in views]
+    cv2.circle(holed[0].mask.view(np.uint8), (W // 2, H // 2), 8, 0, -1)
+    cpu = torch.device("cpu")
+    strict = mvs.visual_hull(holed, [-1, -1, -1], [1, 1, 1], 48, device=cpu)
+    robust = mvs.visual_hull(holed, [-1, -1, -1], [1, 1, 1], 48, device=cpu, max_reject=1)
+    whole = mvs.visual_hull(views, [-1, -1, -1], [1, 1, 1], 48, device=cpu)
+    centre = tuple(n // 2 for n in strict.occupancy.shape)
+    assert whole.occupancy[centre] and robust.occupancy[centre] and not strict.occupancy[centre]
+    assert (strict.occupancy <= whole.occupancy).all() and (whole.occupancy <= robust.occupancy).all()
+    # Looser only where a single view carves (near the sphere, between the views' silhouettes).
+    extra = robust.occupancy & ~whole.occupancy
+    assert extra.sum() < 0.1 * whole.occupancy.sum()
+    # The extent is the strict hull's.
+    assert all(np.allclose(a, b) for a, b in zip(robust.occupied_bounds(), strict.occupied_bounds()))
+
+
 def test_tsdf_fusion_of_exact_depths_gives_the_sphere(sphere_rig):
     views, depths = sphere_rig
     V, faces, _ = mvs.fuse_tsdf(views, depths, voxel=0.02, trunc=0.06)
@@ -257,7 +281,7 @@ def _quad(x0, x1, z0, z1, y=0.0):
     return V, np.array([[0, 1, 2], [0, 2, 3]])
 
 
-def test_hull_side_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side_wall():
+def test_hull_wall_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side_wall():
     # A camera 2 m in front of a vertical wall y = 0 (z up), looking along +y.
     R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
     view = pinhole(R, t)
@@ -265,7 +289,8 @@ def test_hull_side_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side
     view.mask = np.ones((H, W), bool)
     view.mask[:, :8] = False  # not garment there
     V, F = _quad(-5.0, 5.0, 0.5, 5.0)  # the fused mesh covers the wall above z = 0.5 only
-    fill = mvs.hull_side_fill(view, hull_near, MeshCaster(V, F))
+    fill, cap = mvs.hull_wall_fill(view, hull_near, MeshCaster(V, F))
+    assert (cap == 0).all()  # no far wall given: no cap map
     dirs, c = rays(view)
     z_world = c[2] + hull_near * dirs[..., 2]
     inner = np.zeros((H, W), bool)
@@ -277,20 +302,21 @@ def test_hull_side_fill_stands_in_only_where_the_fused_mesh_is_missing_on_a_side
     assert (fill[~view.mask] == 0).all()  # not garment: nothing added
 
 
-def test_hull_side_fill_never_puts_a_lid_on_a_cap():
+def test_hull_wall_fill_never_puts_a_lid_on_a_cap():
     # The same camera raised and looking down at 45° onto a horizontal hull face (the cap
     # over an opening); the fused mesh is elsewhere, so every ray misses it.
     R, t = look_at([0.0, -2.0, 2.0], [0.0, 0.0, 0.0], up=(0.0, 0.0, 1.0))
     view = pinhole(R, t)
     hull_near = _plane_depth(view, [0.0, 0.0, 1.0], 0.0)
     V, F = _quad(-1.0, 1.0, 10.0, 11.0, y=50.0)
-    assert (mvs.hull_side_fill(view, hull_near, MeshCaster(V, F)) == 0).all()
+    side, cap = mvs.hull_wall_fill(view, hull_near, MeshCaster(V, F))
+    assert (side == 0).all() and (cap == 0).all()
     # Tilted to a side wall (normal 20° above horizontal), the same face is filled.
     wall = _plane_depth(view, [0.0, np.cos(np.radians(20)), -np.sin(np.radians(20))], 0.0)
-    assert (mvs.hull_side_fill(view, np.where(wall > 0, wall, 0), MeshCaster(V, F)) > 0).mean() > 0.8
+    assert (mvs.hull_wall_fill(view, np.where(wall > 0, wall, 0), MeshCaster(V, F))[0] > 0).mean() > 0.8
 
 
-def test_hull_side_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_surface():
+def test_hull_wall_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_surface():
     # The hull's wall stands 10 mm in front of the cloth (y = -0.01 against y = 0); the fused
     # mesh covers the wall above z = 0.5. Below it the fill takes the hull's depth plus the lead
     # measured above, which is exactly 10 mm of camera z for a camera looking along +y.
@@ -299,7 +325,8 @@ def test_hull_side_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_sur
     hull_near = _plane_depth(view, [0.0, 1.0, 0.0], -0.01)
     view.mask = np.ones((H, W), bool)
     V, F = _quad(-5.0, 5.0, 0.5, 5.0)
-    fill = mvs.hull_side_fill(view, hull_near, MeshCaster(V, F))
+    fill, cap = mvs.hull_wall_fill(view, hull_near, MeshCaster(V, F))
+    assert (cap == 0).all()  # no far wall given: no cap map
     dirs, c = rays(view)
     z_world = c[2] + hull_near * dirs[..., 2]
     inner = np.zeros((H, W), bool)
@@ -309,6 +336,93 @@ def test_hull_side_fill_moves_back_by_the_hulls_measured_lead_over_the_fused_sur
     assert np.allclose(fill[below], hull_near[below] + 0.01, atol=1e-4)
     truth = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
     assert np.abs(fill[below] - truth[below]).max() < 1e-4
+
+
+
+def test_hull_wall_fill_looks_through_a_cap_to_the_far_wall_less_the_lead():
+    # Looking down at 45° through a cap (z = 0) onto the hull's far wall (y = 1, behind the
+    # opening); the fused mesh is elsewhere, so the cap map is the far wall's depth exactly.
+    R, t = look_at([0.0, -2.0, 2.0], [0.0, 0.0, 0.0], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    hull_near = _plane_depth(view, [0.0, 0.0, 1.0], 0.0)
+    hull_far = _plane_depth(view, [0.0, 1.0, 0.0], 1.0)
+    ok = (hull_near > 0) & (hull_far > hull_near)
+    inner = np.zeros((H, W), bool)
+    inner[2:-2, 2:-2] = True
+    V, F = _quad(-1.0, 1.0, 10.0, 11.0, y=50.0)
+    side, cap = mvs.hull_wall_fill(view, np.where(ok, hull_near, 0), MeshCaster(V, F), hull_far=hull_far)
+    sel = inner & ok & (cap > 0)
+    assert sel.sum() > 0.9 * (inner & ok).sum() > 1000 and (side == 0).all()  # all but ok's rim
+    assert np.allclose(cap[sel], hull_far[sel])
+    # A side wall next to it whose pixels see the fused surface 10 mm behind the hull: the far
+    # wall comes 10 mm (of camera z along the wall's rays) forward.
+    R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    wall = _plane_depth(view, [0.0, 1.0, 0.0], -0.01)
+    dirs, c = rays(view)
+    up = c[2] + wall * dirs[..., 2] > 0.5
+    # Above z = 0.5 the hull's wall is a side wall seen by the mesh; below, a (pretended) cap
+    # region: a depth map whose normal points up there, made by a plane z = 0.5 - y tilted 45°.
+    cap_near = _plane_depth(view, [0.0, 1.0, 1.0] / np.sqrt(2.0), 0.5 / np.sqrt(2.0) - 0.01)
+    near = np.where(up, wall, cap_near)
+    far = np.where(up, wall + 0.2, _plane_depth(view, [0.0, 1.0, 0.0], 0.5))
+    V, F = _quad(-5.0, 5.0, 0.5, 5.0)
+    side, cap = mvs.hull_wall_fill(view, near, MeshCaster(V, F), hull_far=far)
+    band = np.zeros((H, W), bool)
+    band[3:-3, 3:-3] = True
+    lower = band & ~up & (cap > 0) & (far - near > 0.02)  # not where the lead would cross the near wall
+    assert lower.sum() > 300
+    assert np.allclose(cap[lower], far[lower] - 0.01, atol=1e-4)
+    assert (side[band & up] == 0).all()  # seen by the mesh: nothing added
+
+
+
+def test_unseen_fill_takes_the_prior_the_far_wall_behind_a_dark_cap_and_nothing_dark_without_a_hull():
+    from stages import meshing
+
+    # A solid hull box (|x|, |y| <= 0.5, 0 <= z <= 1) seen from above at 45° through its top cap;
+    # the fused mesh is far away (every ray misses it), the first mesh (prior) sits at depth 2.
+    hull = mvs.Hull(occupancy=np.ones((20, 20, 20), bool), lo=np.array([-0.5, -0.5, 0.0]), voxel=0.05)
+    R, t = look_at([0.0, -2.0, 3.0], [0.0, 0.0, 1.0], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    near, far = mvs.hull_depth_bounds(view, hull, device=torch.device("cpu"), step_voxels=0.25)  # as unseen_fill
+    view.mask = near > 0
+    view.image = np.ones((H, W, 1), np.float32)
+    view.image[:, : W // 2] = 0.01  # the left half dark
+    prior = np.where(view.mask, 2.0, 0.0).astype(np.float32)
+    away = MeshCaster(*_quad(-1.0, 1.0, 10.0, 11.0, y=50.0))
+    fill, walls = meshing.unseen_fill(view, prior, away, hull, dark_level=0.1, device=torch.device("cpu"))
+    dirs, c = rays(view)
+    on_cap = view.mask & (c[2] + near * dirs[..., 2] > 1.0 - 1.5 * hull.voxel)  # enters through the top
+    inner = np.zeros((H, W), bool)
+    inner[2:-2, 2:-2] = True
+    dark_cap = inner & on_cap & (view.image[..., 0] < 0.1) & (far > near + 0.2)
+    bright = inner & view.mask & (view.image[..., 0] >= 0.1)
+    assert dark_cap.sum() > 200 and bright.sum() > 200
+    got = dark_cap & (fill != 2.0)
+    assert got.sum() > 0.9 * dark_cap.sum()  # the rim of the cap has no normal estimate
+    assert np.allclose(fill[got], far[got], atol=1e-4)  # no side wall sees the mesh: no lead
+    assert (fill[bright] == 2.0).all()  # bright: the first mesh, cap or not
+    assert walls == int((view.mask & (fill != 2.0) & (fill > 0)).sum())
+    # Without a hull nothing tells a lid from cloth: the dark pixels take nothing, the bright the prior.
+    fill, walls = meshing.unseen_fill(view, prior, away, None, dark_level=0.1, device=torch.device("cpu"))
+    assert walls == 0 and (fill[view.mask & (view.image[..., 0] < 0.1)] == 0).all() and (fill[bright] == 2.0).all()
+    # Where the mesh is seen nothing is added; where the prior misses too, a side wall stands in.
+    R, t = look_at([0.0, -3.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    side = pinhole(R, t)
+    near, _ = mvs.hull_depth_bounds(side, hull, device=torch.device("cpu"), step_voxels=0.25)
+    side.mask = near > 0
+    side.image = np.ones((H, W, 1), np.float32)
+    front = MeshCaster(*_quad(-0.6, 0.6, 0.5, 1.2, y=-0.5))  # the cloth on the hull's front face, upper half
+    fill, walls = meshing.unseen_fill(side, np.zeros((H, W), np.float32), front, hull, 0.1, torch.device("cpu"))
+    dirs, c = rays(side)
+    z_world = c[2] + near * dirs[..., 2]
+    import cv2
+
+    inner = cv2.erode(side.mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # the rim has no normal
+    lower, upper = inner & (z_world < 0.45), side.mask & (z_world > 0.55)
+    assert lower.sum() > 200 and upper.sum() > 200
+    assert (fill[upper] == 0).all() and np.allclose(fill[lower], near[lower], atol=1e-4) and walls >= lower.sum()
 
 
 # -- the refinement sweep's pieces --------------------------------------------------------------
