@@ -476,11 +476,7 @@ def hull_wall_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
     n = np.cross(du, dv)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     side = valid & (np.abs(n[..., 2]) < max_up)
-    cap = valid & ~side
-    if hull_far is None:
-        cap &= False
-    else:
-        cap &= hull_far > hull_near
+    cap = valid & ~side & (hull_far > hull_near) if hull_far is not None else np.zeros_like(side)
     use = side | cap
     if not use.any():
         return side_out, cap_out
