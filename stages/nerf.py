@@ -10,7 +10,8 @@ assembled from, `evaluation.py` the test-view scores):
   bounding-box interval instead (the ablation);
 - encoding: a multiresolution hash grid in torch (or the sinusoidal positional encoding);
   density MLP with truncated-exp activation; log-space transmittance;
-- lighting: a training ray is rendered once per light (BRDF from the predicted albedo, normal,
+- lighting: a training ray is rendered once per light (BRDF from the predicted albedo, normal
+  (a learned tilt of the normals stage's maps baked onto the surface, `normal_bake.py`),
   F0, anisotropic roughness and sheen, with shadow rays against the mesh, plus a neural indirect
   term scaled by a material-dependent γ) and every training pattern's colour is the weighted sum
   of those responses, so each ray is supervised by all its shots at once and any new pattern,
@@ -122,6 +123,8 @@ class NerfConfig:
     """Texture loss weight"""
     w_normals: float = option(0.02)
     """Normals loss weight"""
+    normal_bake_rel: float = option(0.0015)
+    """Normal bake cell x diagonal; 0 off"""
     w_temporal: float = option(0.01)
     """Temporal loss weight"""
     w_assign_entropy: float = option(1e-3)
@@ -160,7 +163,7 @@ class NerfConfig:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "12"
+    version = "13"
     upstream = ("ingest", "sfm", "mesh", "normals")
     optional_upstream = ("normals",)
     config_class = NerfConfig
@@ -218,7 +221,7 @@ class Nerf(Stage):
         # 1. the training rays, their labels under every training pattern
         train_lights = LightTable.from_capture(capture, pattern_lights(capture, train_patterns))
         weights = pattern_matrix(capture, train_patterns, train_lights.ids)
-        normals = self._normals(ctx, train_cams) if cfg.w_normals > 0 else None
+        normals = self._normals(ctx, train_cams) if cfg.w_normals > 0 or cfg.normal_bake_rel > 0 else None
         t0 = time.perf_counter()
         data = build_training_set(cams_doc, index, ingest_dir(ctx), caster, train_cams, train_patterns, train_lights,
                                   shadow_offset, margin, weights=weights, normals=normals,
@@ -237,8 +240,11 @@ class Nerf(Stage):
                                          for m in capture.manifest.materials], cfg.material_dim, cfg.seed)
         elif not capture.manifest.materials:
             ctx.skip_substep("material codes", "the manifest lists no materials: one code for the whole garment")
-        model = GarmentField(prepare.field_spec(cfg, caster, half_width, margin, material_ids, len(train_patterns)),
-                             init)
+        spec = prepare.field_spec(cfg, caster, half_width, margin, material_ids, len(train_patterns))
+        bake = self._normal_bake(ctx, cfg, data, spec, caster.diagonal)
+        model = GarmentField(spec, init)
+        if bake is not None:
+            model.set_normal_bake(*bake)
         s = prepare.settings_from_config(cfg, device)
         dyn = prepare.dynamic_lights(capture)
         if dyn is None:
@@ -383,6 +389,32 @@ class Nerf(Stage):
                 if known.any():
                     out["nerf.region_label_accuracy"] = float(np.mean(lut[lab[known]] == true[known]))
         return out
+
+    @staticmethod
+    def _normal_bake(ctx, cfg: NerfConfig, data, spec, diagonal: float):
+        """The normals stage's maps of the training views baked onto the surface
+        (`radiance.normal_bake`) as (keys, vectors) tensors with `spec` set for them, or None with
+        the reason said."""
+        import numpy as np
+        import torch
+        from .radiance import normal_bake
+
+        if cfg.normal_bake_rel <= 0:
+            ctx.skip_substep("normal bake", "normal_bake_rel is 0: shading starts from the mesh normals")
+            return None
+        if data.ps_normals is None:
+            ctx.skip_substep("normal bake", "normals stage output not available: shading starts from the mesh normals")
+            return None
+        t0 = time.perf_counter()
+        cell = cfg.normal_bake_rel * diagonal
+        points = (data.origins + data.t_hit[:, None] * data.dirs).numpy()
+        keys, vectors = normal_bake.bake(points, data.ps_normals.numpy(), data.ps_conf.numpy(), data.side.numpy(),
+                                         cell, np.asarray(spec.bbox_min, np.float64))
+        spec.shading_cell, spec.shading_cells = float(cell), int(len(keys))
+        agree = float(np.linalg.norm(vectors, axis=1).mean()) if len(keys) else 0.0
+        ctx.say(f"normal bake: {len(keys)} cells of {cell * 1000:.2f} mm from {len(points)} training pixels "
+                f"(mean agreement {agree:.2f}) in {time.perf_counter() - t0:.1f} s")
+        return torch.from_numpy(keys), torch.from_numpy(vectors)
 
     @staticmethod
     def _check_config(cfg: NerfConfig) -> None:

@@ -79,7 +79,7 @@ def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supers
 def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0,
               offset: tuple[float, float] = (0.0, 0.0), footprint: float = 1.0) -> dict:
     """The rays of a camera's pixels that see the mesh: `pix` (flat pixel indices), `origins`,
-    `dirs`, `t`, smooth `normal`, and `coverage` (the share of the pixel the mesh covers: 1 inside
+    `dirs`, `t`, smooth `normal`, the face `side` it sees (`MeshCaster.side`), and `coverage` (the share of the pixel the mesh covers: 1 inside
     the silhouette; along it, from `silhouette_coverage` when `edge_supersample` > 1). With
     `offset` and `footprint` (pixels) the rays go through the centres of the sub-pixel squares of
     that side `offset` off the pixel centres, and `coverage` is the share of that square."""
@@ -95,13 +95,13 @@ def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0,
         p = edge["pix"]
         sub = caster.cast(edge["origins"], edge["dirs"])
         origins[p], dirs[p] = edge["origins"], edge["dirs"]
-        hit["t"][p], hit["normal"][p] = sub["t"], sub["normal"]
+        hit["t"][p], hit["normal"][p], hit["side"][p] = sub["t"], sub["normal"], sub["side"]
         seen = seen.copy()
         seen[p] = sub["hit"] & (edge["coverage"] > 0)
         coverage[p] = edge["coverage"]
     pix = np.nonzero(seen)[0]
     return {"pix": pix, "origins": origins[pix], "dirs": dirs[pix], "t": hit["t"][pix], "normal": hit["normal"][pix],
-            "coverage": coverage[pix]}
+            "side": hit["side"][pix], "coverage": coverage[pix]}
 
 
 class MeshCaster:
@@ -163,7 +163,7 @@ class MeshCaster:
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
         """Per ray: `hit`, `t` (0 on a miss), and at hits the smooth `normal` and face normal
-        `geom` of `cast_hits`; zeros on a miss."""
+        `geom` of `cast_hits` and the `side` of the face the ray sees (`side`); zeros on a miss."""
         h = self.cast_hits(origins, dirs)
         hit = np.zeros(len(dirs), bool)
         hit[h["pix"]] = True
@@ -172,7 +172,9 @@ class MeshCaster:
         normal = np.zeros_like(dirs, dtype=np.float64)
         geom = np.zeros_like(dirs, dtype=np.float64)
         normal[h["pix"]], geom[h["pix"]] = h["normal"], h["geom"]
-        return {"hit": hit, "t": t, "normal": normal, "geom": geom}
+        side = np.zeros(len(dirs), np.int64)
+        side[h["pix"]] = self.side(h["prim"], h["geom"])
+        return {"hit": hit, "t": t, "normal": normal, "geom": geom, "side": side}
 
     def visible(self, points: np.ndarray, normals: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
                 offset: float) -> np.ndarray:

@@ -13,7 +13,8 @@ Per ray, from the composited feature h̄:
 - material: a softmax assignment a = softmax(A h̄) over the K material codes (one per manifest
   material), m = Σ a_k code_k, γ = Σ a_k γ_k (material-dependent indirect weight);
 - appearance head [h̄, m] → albedo, F0 (RGB), anisotropic GGX roughness (α_t, α_b), sheen colour,
-  and a normal tilt in the mesh normal's tangent frame;
+  and a normal tilt in the tangent frame of the base normal (the normals stage's maps baked onto
+  the surface, `normal_bake`; the mesh normal where none saw it);
 - for every light ℓ = (position or direction, RGB intensity): c_dir = BRDF·cos · I/r² · V
   (V: shadow ray against the mesh), and c_indir = softplus(N([h̄, m, light direction and
   distance in the local frame, SH(view direction in the local frame)])) · I/r² (no shadowing);
@@ -31,6 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import normal_bake
 from .encoding import FrequencyEncoding, HashGrid, sh_dim, sh_encode
 from .render import composite, interval_samples, shell_samples, trunc_exp
 from .shading import brdf_cos_local, light_geometry, tangent_frame
@@ -70,6 +72,11 @@ class FieldSpec:
     """Without lighting: one learned appearance code per training pattern (0 = none), as
     nerfstudio's per-image appearance embedding; renders use their mean."""
     appearance_dim: int = 16
+    shading_cell: float = 0.0
+    """Cell side (world units) of the normal bake the base shading normal is read from; 0: the
+    mesh normal."""
+    shading_cells: int = 0
+    """Cells the normal bake holds (its buffers' size)."""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -111,6 +118,10 @@ class GarmentField(nn.Module):
         if na:
             self.pattern_codes = nn.Parameter(torch.zeros(spec.appearance_codes, na))
         self.log_exposure = nn.Parameter(torch.zeros(()))
+        # The normal bake (`normal_bake`): sorted cell keys, their mean normals and the grid origin.
+        self.register_buffer("shade_keys", torch.zeros(spec.shading_cells, dtype=torch.int64))
+        self.register_buffer("shade_vectors", torch.zeros(spec.shading_cells, 3))
+        self.register_buffer("shade_origin", torch.tensor(spec.bbox_min, dtype=torch.float32))
         if spec.max_displacement > 0:
             # The mesh is a few mm off the cloth: each view then reads the texture at a different
             # cloth point. A smooth scalar field u(p) moves the sampled surface u/|n·d| along
@@ -201,7 +212,23 @@ class GarmentField(nn.Module):
 
     def surface(self, rays: dict, march: dict, code_override=None) -> dict:
         """BRDF parameters and the shading frame of every ray."""
-        return self.shading_frame(rays["normals"], self.surface_params(march["h"], code_override))
+        base = self.base_normals(rays["origins"] + rays["t_hit"][:, None] * rays["dirs"], rays["normals"])
+        return self.shading_frame(base, self.surface_params(march["h"], code_override))
+
+    def set_normal_bake(self, keys: torch.Tensor, vectors: torch.Tensor) -> None:
+        """Install a normal bake (`normal_bake.bake` on the grid from `shade_origin`, cell
+        `spec.shading_cell`)."""
+        self.spec.shading_cells = int(keys.numel())
+        self.shade_keys = keys.to(self.shade_keys.device, torch.int64)
+        self.shade_vectors = vectors.to(self.shade_vectors.device, torch.float32)
+
+    def base_normals(self, points: torch.Tensor, mesh_normals: torch.Tensor) -> torch.Tensor:
+        """The normal the shading tilt starts from at surface points (R, 3): the normal bake's
+        where it has one (`normal_bake.lookup`), else `mesh_normals` (R, 3, facing the viewer)."""
+        if self.spec.shading_cell <= 0 or self.shade_keys.numel() == 0:
+            return mesh_normals
+        return normal_bake.lookup(self.shade_keys, self.shade_vectors, self.spec.shading_cell, self.shade_origin,
+                                  points, mesh_normals)
 
     def surface_params(self, h: torch.Tensor, code_override=None) -> dict:
         """What a surface point's composited feature h decides, whatever the view and the lights:

@@ -32,7 +32,11 @@ def load_model(path, device: str = "cpu") -> tuple[GarmentField, dict]:
         raise ValueError(f"{path}: unknown model format {blob.get('format')!r}")
     spec = FieldSpec(**json.loads(blob["spec"]))
     model = GarmentField(spec)
-    model.load_state_dict(blob["state"])
+    state = dict(blob["state"])
+    for k, v in model.state_dict().items():  # a checkpoint from before the normal bake: none
+        if k.startswith("shade_") and k not in state:
+            state[k] = v
+    model.load_state_dict(state)
     model.to(device).eval()
     return model, json.loads(blob["extra"])
 

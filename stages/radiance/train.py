@@ -50,6 +50,8 @@ class TrainData:
     """(P, L, 3) pattern weights over the training lights."""
     lights: LightTable
     patterns: list
+    side: torch.Tensor | None = None
+    """(R,) uint8: 1 where the ray sees the back of its mesh face (`MeshCaster.side`)."""
     ps_normals: torch.Tensor | None = None
     ps_conf: torch.Tensor | None = None
     regions: torch.Tensor | None = None
@@ -67,7 +69,7 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
                        weights: np.ndarray, normals: dict | None = None, is_training=None,
                        progress=lambda it, **k: it) -> TrainData:
     cols = {k: [] for k in ("origins", "dirs", "t", "normal", "near", "far", "vis", "targets", "valid", "mask",
-                            "cam", "pix", "ps_n", "ps_c")}
+                            "cam", "pix", "side", "ps_n", "ps_c")}
     offsets, widths, heights, maps = [], [], [], []
     total = 0
     pcol = {p: k for k, p in enumerate(train_patterns)}
@@ -97,6 +99,7 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
         cols["normal"].append(rays["normal"]); cols["near"].append(near); cols["far"].append(far)
         cols["vis"].append(vis.astype(np.float16)); cols["targets"].append(targets); cols["valid"].append(valid)
         cols["mask"].append(mask); cols["cam"].append(np.full(len(pix), ci)); cols["pix"].append(pix)
+        cols["side"].append(rays["side"])
         if normals is not None:
             n_img, c_img = normals.get(cam_id, (None, None))
             if n_img is None:
@@ -119,7 +122,7 @@ def build_training_set(cams_doc: dict, index: dict, ingest_dir: Path, caster: Me
                      cam_offset=torch.tensor(offsets), cam_w=torch.tensor(widths), cam_h=torch.tensor(heights),
                      pixel_map=torch.from_numpy(np.concatenate(maps)),
                      weights=torch.from_numpy(weights),
-                     lights=lights, patterns=list(train_patterns))
+                     lights=lights, patterns=list(train_patterns), side=cat("side", np.uint8))
     if normals is not None:
         data.ps_normals, data.ps_conf = cat("ps_n", np.float32), cat("ps_c", np.float32)
     return data

@@ -170,12 +170,14 @@ class BakedStudent:
     KEYS = ("acc", "offset", "m", "gamma", "albedo", "f0", "alpha_t", "alpha_b", "sheen", "ray_code",
             "normal_front", "normal_back")
 
-    def __init__(self, student: Student, model, texel_normals: np.ndarray, chunk: int = 65536):
+    def __init__(self, student: Student, model, texel_normals: np.ndarray, chunk: int = 65536,
+                 texel_points: np.ndarray | None = None):
         self.texture = student.texture
         self.half_width = student.spec.half_width
         g = student.spec.geo_features
         device = student.table.device
         normals = torch.as_tensor(texel_normals, dtype=torch.float32, device=device)
+        points = None if texel_points is None else torch.as_tensor(texel_points, dtype=torch.float32, device=device)
         parts: dict[str, list] = {k: [] for k in self.KEYS}
         with torch.no_grad():
             for a in range(0, student.table.shape[0], chunk):
@@ -185,8 +187,12 @@ class BakedStudent:
                 params["offset"] = torch.tanh(out[:, g + 1].float())[:, None] * self.half_width
                 params["gamma"] = params["gamma"][:, None]
                 n0 = normals[a:a + chunk]
-                params["normal_front"] = model.shading_frame(n0, params)["normal"]
-                params["normal_back"] = model.shading_frame(-n0, params)["normal"]
+                n_front, n_back = n0, -n0
+                if points is not None:  # the field's base shading normal there (its normal bake)
+                    n_front = model.base_normals(points[a:a + chunk], n0)
+                    n_back = model.base_normals(points[a:a + chunk], -n0)
+                params["normal_front"] = model.shading_frame(n_front, params)["normal"]
+                params["normal_back"] = model.shading_frame(n_back, params)["normal"]
                 for k in self.KEYS:
                     parts[k].append(params[k].float())
         self.sizes = {k: parts[k][0].shape[1] for k in self.KEYS}
@@ -199,8 +205,8 @@ class BakedStudent:
         key = (id(model), id(caster), student.table._version, student.table.data_ptr())
         cached = getattr(student, "_baked", None)
         if cached is None or cached[0] != key:
-            _, normals = student.texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
-            cached = (key, cls(student, model, normals))
+            points, normals = student.texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
+            cached = (key, cls(student, model, normals, texel_points=points))
             student._baked = cached
         return cached[1]
 

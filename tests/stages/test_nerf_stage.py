@@ -67,6 +67,7 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     record = json.loads((folder / "_record.json").read_text())
     skipped = {n["skipped"] for n in record["notes"]}
     assert "normal agreement" not in skipped  # the normals stage's maps are used
+    assert "normal bake" not in skipped  # and baked onto the surface as the base shading normal
 
 
 def _quarter_cam08(work, capture_dir, extra, pattern):
@@ -87,19 +88,27 @@ def _quarter_cam08(work, capture_dir, extra, pattern):
 
 def test_checkpoint_loads_renders_and_swaps_materials(tiny_nerf, tiny_capture):
     from stages.radiance.train import render_view
+    from stages.raycast import view_rays
 
     work, folder, _ = tiny_nerf
     model, extra = load_model(folder / "model.pt")
     assert model.spec.material_names == [m["id"] for m in yaml.safe_load((tiny_capture / "capture.yaml").read_text())["materials"]]
     cam, args = _quarter_cam08(work, tiny_capture, extra, "dyn_t000")
     caster = args[0]
+    # the normal bake came with the checkpoint: the base shading normal is the normals stage's
+    # where the training views saw the surface, a unit vector, not the mesh normal
+    assert model.spec.shading_cells > 1000 and model.shade_keys.numel() == model.spec.shading_cells
+    hits = view_rays(cam, caster)
+    pts = torch.from_numpy(hits["origins"] + hits["t"][:, None] * hits["dirs"]).float()
+    mesh_n = torch.from_numpy(hits["normal"]).float()
+    base = model.base_normals(pts, mesh_n)
+    assert torch.allclose(base.norm(dim=-1), torch.ones(len(base)), atol=1e-5)
+    assert float((1 - (base * mesh_n).sum(-1)).mean()) > 1e-4
     image = render_view(model, cam, *args)
     assert image.shape == (1, 90, 120, 3) and np.isfinite(image).all() and image.max() > 0
     # Anti-aliased silhouette: off it the pixels are unchanged; on it a pixel whose centre ray
     # hits is the same ray's colour scaled by its coverage, and some pixels the centre ray
     # missed now show part of the garment.
-    from stages.raycast import view_rays
-
     edged = render_view(model, cam, *args, edge_supersample=4)
     rays = view_rays(cam, caster, 4)
     full = np.zeros(90 * 120, np.float32)
