@@ -118,10 +118,10 @@ class GarmentField(nn.Module):
         if na:
             self.pattern_codes = nn.Parameter(torch.zeros(spec.appearance_codes, na))
         self.log_exposure = nn.Parameter(torch.zeros(()))
-        # The normal bake (`normal_bake`): sorted cell keys, their mean normals and the grid origin.
+        # The normal bake (`normal_bake`, on the grid from `bbox_min`): sorted cell keys and their
+        # mean normals.
         self.register_buffer("shade_keys", torch.zeros(spec.shading_cells, dtype=torch.int64))
         self.register_buffer("shade_vectors", torch.zeros(spec.shading_cells, 3))
-        self.register_buffer("shade_origin", torch.tensor(spec.bbox_min, dtype=torch.float32))
         if spec.max_displacement > 0:
             # The mesh is a few mm off the cloth: each view then reads the texture at a different
             # cloth point. A smooth scalar field u(p) moves the sampled surface u/|n·d| along
@@ -216,7 +216,7 @@ class GarmentField(nn.Module):
         return self.shading_frame(base, self.surface_params(march["h"], code_override))
 
     def set_normal_bake(self, keys: torch.Tensor, vectors: torch.Tensor) -> None:
-        """Install a normal bake (`normal_bake.bake` on the grid from `shade_origin`, cell
+        """Install a normal bake (`normal_bake.bake` on the grid from `bbox_min`, cell
         `spec.shading_cell`)."""
         self.spec.shading_cells = int(keys.numel())
         self.shade_keys = keys.to(self.shade_keys.device, torch.int64)
@@ -227,7 +227,7 @@ class GarmentField(nn.Module):
         where it has one (`normal_bake.lookup`), else `mesh_normals` (R, 3, facing the viewer)."""
         if self.spec.shading_cell <= 0 or self.shade_keys.numel() == 0:
             return mesh_normals
-        return normal_bake.lookup(self.shade_keys, self.shade_vectors, self.spec.shading_cell, self.shade_origin,
+        return normal_bake.lookup(self.shade_keys, self.shade_vectors, self.spec.shading_cell, self.bbox_min,
                                   points, mesh_normals)
 
     def surface_params(self, h: torch.Tensor, code_override=None) -> dict:

@@ -22,10 +22,7 @@ _CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 
 
 def pack(ijk):
     """Cell indices (N, 3) int64, each within ±2²⁰, as one sortable int64 key (numpy or torch)."""
-    if isinstance(ijk, torch.Tensor):
-        a = ijk + _OFF
-        return (a[..., 0] << (2 * _BITS)) | (a[..., 1] << _BITS) | a[..., 2]
-    a = np.asarray(ijk, np.int64) + _OFF
+    a = (ijk if isinstance(ijk, torch.Tensor) else np.asarray(ijk, np.int64)) + _OFF
     return (a[..., 0] << (2 * _BITS)) | (a[..., 1] << _BITS) | a[..., 2]
 
 
