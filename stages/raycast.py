@@ -79,8 +79,9 @@ def silhouette_coverage(cam: dict, caster: "MeshCaster", hit: np.ndarray, supers
 def view_rays(cam: dict, caster: "MeshCaster", edge_supersample: int = 0,
               offset: tuple[float, float] = (0.0, 0.0), footprint: float = 1.0) -> dict:
     """The rays of a camera's pixels that see the mesh: `pix` (flat pixel indices), `origins`,
-    `dirs`, `t`, smooth `normal`, the face `side` it sees (`MeshCaster.side`), and `coverage` (the share of the pixel the mesh covers: 1 inside
-    the silhouette; along it, from `silhouette_coverage` when `edge_supersample` > 1). With
+    `dirs`, `t`, smooth `normal`, the face `side` it sees (`MeshCaster.side`), and `coverage` (the
+    share of the pixel the mesh covers: 1 inside the silhouette; along it, from
+    `silhouette_coverage` when `edge_supersample` > 1). With
     `offset` and `footprint` (pixels) the rays go through the centres of the sub-pixel squares of
     that side `offset` off the pixel centres, and `coverage` is the share of that square."""
     n = int(cam["width"]) * int(cam["height"])

@@ -187,12 +187,11 @@ class BakedStudent:
                 params["offset"] = torch.tanh(out[:, g + 1].float())[:, None] * self.half_width
                 params["gamma"] = params["gamma"][:, None]
                 n0 = normals[a:a + chunk]
-                n_front, n_back = n0, -n0
-                if points is not None:  # the field's base shading normal there (its normal bake)
-                    n_front = model.base_normals(points[a:a + chunk], n0)
-                    n_back = model.base_normals(points[a:a + chunk], -n0)
+                # the field's base shading normal there (its normal bake); the back side's is its
+                # negative (the bake turns to whichever side the fallback normal faces)
+                n_front = n0 if points is None else model.base_normals(points[a:a + chunk], n0)
                 params["normal_front"] = model.shading_frame(n_front, params)["normal"]
-                params["normal_back"] = model.shading_frame(n_back, params)["normal"]
+                params["normal_back"] = model.shading_frame(-n_front, params)["normal"]
                 for k in self.KEYS:
                     parts[k].append(params[k].float())
         self.sizes = {k: parts[k][0].shape[1] for k in self.KEYS}

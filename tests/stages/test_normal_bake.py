@@ -79,6 +79,10 @@ def test_lookup_stays_finite_and_unit_for_opposed_and_empty_bakes():
     out = nb.lookup(torch.from_numpy(keys), torch.from_numpy(vec), 0.5, torch.zeros(3), torch.rand(256, 3) * 3,
                     fb[:1].expand(256, 3))
     assert torch.isfinite(out).all() and torch.allclose(out.norm(dim=-1), torch.ones(256), atol=1e-5)
+    # seen from the other side the base normal is the negative (the student bakes the back so)
+    pts, fb2 = torch.rand(256, 3) * 3, torch.nn.functional.normalize(torch.randn(256, 3), dim=-1)
+    args = (torch.from_numpy(keys), torch.from_numpy(vec), 0.5, torch.zeros(3), pts)
+    assert torch.allclose(nb.lookup(*args, -fb2), -nb.lookup(*args, fb2), atol=1e-6)
 
 
 def test_the_field_shades_from_its_bake_and_keeps_it_through_save_and_load(tmp_path):
