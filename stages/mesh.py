@@ -65,11 +65,15 @@ class MeshConfig:
     """Hull walls fill unseen parts"""
     refine_scale: float = option(1.0)
     """Refine sweep x image; 0 off"""
-    refine_ahead_rel: float = option(0.0027)
+    refine_ahead_rel: float = option(0.0081)
     """Depth ahead x diagonal"""
     refine_behind_rel: float = option(0.0135)
     """Depth behind x diagonal"""
-    refine_depths: int = option(37)
+    refine_smooth_px: float = option(5.0)
+    """Prior smoothing, px; 0 off"""
+    refine_smooth_depth_rel: float = option(0.015)
+    """Prior smoothing edge x diag"""
+    refine_depths: int = option(49)
     """Refine: depths"""
     refine_window: int = option(11)
     """ZNCC window, px"""
@@ -117,7 +121,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "9"
+    version = "10"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -298,6 +302,9 @@ class Mesh(Stage):
                 problems.append("refine_ahead_rel and refine_behind_rel must be at least 0, and not both 0")
             if cfg.refine_voxel_rel <= 0:
                 problems.append(f"refine_voxel_rel={cfg.refine_voxel_rel} (positive)")
+            if cfg.refine_smooth_px < 0 or cfg.refine_smooth_depth_rel <= 0:
+                problems.append(f"refine_smooth_px={cfg.refine_smooth_px} (0 or more) and refine_smooth_depth_rel="
+                                f"{cfg.refine_smooth_depth_rel} (positive)")
         if cfg.patterns < 0 or (cfg.patterns == 0 and not cfg.match_median):
             problems.append("match on something: match_median true or patterns at least 1")
         if problems:

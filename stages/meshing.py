@@ -211,9 +211,12 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
     ahead, behind = cfg.refine_ahead_rel * diag, cfg.refine_behind_rel * diag
     raw = []
     for i in progress(range(len(views)), total=len(views), desc="refinement sweep"):
-        ok = priors[i] > 0
-        near = np.where(ok, np.maximum(priors[i] - ahead, 1e-6), 0).astype(np.float32)
-        far = np.where(ok, priors[i] + behind, 0).astype(np.float32)
+        # The window's hypotheses follow the prior's surface: a smoothed prior, not the first
+        # mesh's facets and bumps.
+        prior = mvs.smooth_depth(priors[i], cfg.refine_smooth_px, cfg.refine_smooth_depth_rel * diag)
+        ok = prior > 0
+        near = np.where(ok, np.maximum(prior - ahead, 1e-6), 0).astype(np.float32)
+        far = np.where(ok, prior + behind, 0).astype(np.float32)
         depth, cost = mvs.plane_sweep(views[i], [views[j] for j in neighbours[i]], near, far, cfg.refine_depths,
                                       window=cfg.refine_window, top_k=cfg.top_k, device=device,
                                       min_level=cfg.dark_rel * garment_level(views[i]))

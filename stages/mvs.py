@@ -225,7 +225,25 @@ def hull_depth_bounds(view: View, hull: Hull, device: torch.device | None = None
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
-    return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
+    """Mean over a k x k box (odd k) at every pixel of (N, C, H, W), over the pixels inside the
+    image: a column pass then a row pass (the same mean as one k x k pass, in half the time)."""
+    x = F.avg_pool2d(x, (k, 1), stride=1, padding=(k // 2, 0), count_include_pad=False)
+    return F.avg_pool2d(x, (1, k), stride=1, padding=(0, k // 2), count_include_pad=False)
+
+
+def smooth_depth(depth: np.ndarray, sigma_px: float, depth_sigma: float) -> np.ndarray:
+    """Edge-preserving smoothing of a depth map (0 = invalid): a bilateral filter of spatial
+    sigma `sigma_px` pixels and range sigma `depth_sigma` (depth units), over valid pixels only
+    (an invalid pixel, or one across a depth edge, gets no weight). Invalid pixels stay 0."""
+    import cv2
+
+    valid = depth > 0
+    if sigma_px <= 0 or not valid.any():
+        return depth.astype(np.float32, copy=True)
+    far = float(depth[valid].max()) + 100.0 * depth_sigma
+    src = np.where(valid, depth, far).astype(np.float32)
+    out = cv2.bilateralFilter(src, int(2 * round(2.5 * sigma_px) + 1), float(depth_sigma), float(sigma_px))
+    return np.where(valid, out, 0).astype(np.float32)
 
 
 def plane_sweep(ref: View, sources: list[View], near: np.ndarray, far: np.ndarray, num_depths: int,

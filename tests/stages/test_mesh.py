@@ -79,6 +79,7 @@ def test_outputs_mesh_preview_and_depth_maps(tiny_mesh, tiny_capture):
 
 
 def _context(tmp_path: Path, cameras: dict, config: MeshConfig | None = None) -> StageContext:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     ingest = tmp_path / "ingest"
     sfm = tmp_path / "sfm"
     ingest.mkdir()
@@ -106,6 +107,10 @@ def test_bad_settings_are_input_errors(tmp_path):
     ctx = _context(tmp_path, {"cam00": {"registered": True}, "cam01": {"registered": True}},
                    MeshConfig(window=6, match_median=False))
     with pytest.raises(StageInputError, match="window=6.*match on something"):
+        Mesh().run(ctx)
+    ctx = _context(tmp_path / "smooth", {"cam00": {"registered": True}, "cam01": {"registered": True}},
+                   MeshConfig(refine_smooth_px=-1.0))
+    with pytest.raises(StageInputError, match="refine_smooth_px=-1.0"):
         Mesh().run(ctx)
 
 

@@ -458,3 +458,56 @@ def test_a_narrow_sweep_around_an_offset_prior_recovers_the_plane(plane_rig):
     # Measured: 0.0018 median, 0.0078 at the 95th percentile (a pixel here spans 0.022 at 2 m),
     # against the prior's 0.03 everywhere: about the full-range sweep's accuracy (test above).
     assert np.median(err) < 0.003 and np.percentile(err, 95) < 0.012
+
+
+def test_a_bumpy_prior_smoothed_first_gives_a_better_narrow_sweep(plane_rig):
+    # The refinement's hypotheses follow its prior surface across the ZNCC window: a prior with
+    # 4-pixel bumps of ±1 % of the depth (20 mm at 2 m) tilts every window; smoothed first
+    # (mvs.smooth_depth), the hypotheses are near-parallel to the plane again.
+    views, depths = plane_rig
+    v, u = np.mgrid[0:H, 0:W]
+    bumps = np.where(((u // 4) + (v // 4)) % 2 == 0, 1.01, 0.99).astype(np.float32)
+    prior = depths[0] * 0.995 * bumps
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True
+
+    def median_error(p):
+        depth, _ = mvs.plane_sweep(views[0], views[1:], p * 0.97, p * 1.03, 31, window=7, top_k=2,
+                                   device=torch.device("cpu"))
+        ok = inner & (depth > 0)
+        return float(np.median(np.abs(depth[ok] - depths[0][ok]))), ok.sum() / inner.sum()
+
+    raw_err, raw_cover = median_error(prior)
+    smooth_err, smooth_cover = median_error(mvs.smooth_depth(prior, 3.0, 0.1))
+    # Measured: 0.0202 median error with the bumpy prior, 0.0023 with it smoothed (the plane's
+    # own full-range figure is 0.0018), both covering every inner pixel.
+    assert smooth_cover > 0.95 and smooth_err < 0.004 and raw_err > 4 * smooth_err
+
+
+def test_box_mean_counts_only_pixels_inside_the_image():
+    x = torch.arange(25, dtype=torch.float32).reshape(1, 1, 5, 5)  # x[r, c] = 5 r + c
+    m = mvs._box(x, 3)[0, 0]
+    assert m[0, 0].item() == pytest.approx((0 + 1 + 5 + 6) / 4)  # a corner: 2 x 2 inside
+    assert m[0, 2].item() == pytest.approx((1 + 2 + 3 + 6 + 7 + 8) / 6)  # an edge: 2 x 3
+    assert m[2, 2].item() == pytest.approx(12.0)  # the centre: the mean of 6..18 is 12
+    assert m[4, 4].item() == pytest.approx((18 + 19 + 23 + 24) / 4)
+
+
+def test_smooth_depth_keeps_edges_holes_and_constant_surfaces():
+    depth = np.full((40, 60), 2.0, np.float32)
+    depth[:, 30:] = 2.5  # a 0.5 step: an occlusion edge
+    depth[10:14, 5:9] = 0  # a hole
+    out = mvs.smooth_depth(depth, 3.0, 0.02)
+    assert (out[10:14, 5:9] == 0).all()  # holes stay holes
+    valid = depth > 0
+    # Neither the hole (0) nor the far side of the step pulls a pixel: constant on each side.
+    assert np.abs(out[valid] - depth[valid]).max() < 1e-5
+    rng = np.random.default_rng(0)
+    noisy = np.where(valid, depth + rng.normal(0, 0.005, depth.shape), 0).astype(np.float32)
+    out = mvs.smooth_depth(noisy, 3.0, 0.02)
+    left, right = valid[:, :30] & (np.arange(30)[None] < 26), np.s_[:, 34:]
+    assert np.std(out[:, :30][left] - 2.0) < 0.4 * 0.005  # noise averaged down
+    assert np.abs(out[right] - 2.5).max() < 0.01  # and the edge kept
+    assert np.isfinite(out).all()
+    assert (mvs.smooth_depth(np.zeros((8, 8), np.float32), 3.0, 0.02) == 0).all()
+    assert np.array_equal(mvs.smooth_depth(depth, 0.0, 0.02), depth)
