@@ -477,7 +477,7 @@ def test_a_bumpy_prior_smoothed_first_gives_a_better_narrow_sweep(plane_rig):
         ok = inner & (depth > 0)
         return float(np.median(np.abs(depth[ok] - depths[0][ok]))), ok.sum() / inner.sum()
 
-    raw_err, raw_cover = median_error(prior)
+    raw_err, _ = median_error(prior)
     smooth_err, smooth_cover = median_error(mvs.smooth_depth(prior, 3.0, 0.1))
     # Measured: 0.0202 median error with the bumpy prior, 0.0023 with it smoothed (the plane's
     # own full-range figure is 0.0018), both covering every inner pixel.
