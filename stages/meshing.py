@@ -192,9 +192,9 @@ def hull_fill(views, hull_fronts: list[np.ndarray], V: np.ndarray, Fc: np.ndarra
 def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns: list[str], cfg,
                 V: np.ndarray, Fc: np.ndarray, diag: float, centre: np.ndarray, device,
                 say=print, progress=lambda it, **k: it, hull: mvs.Hull | None = None):
-    """Sweep a narrow range around the first mesh at `refine_scale`, fuse what neighbours
-    confirm at `refine_voxel_rel`, let the first mesh stand in (but not on dark pixels) where the
-    new one leaves a view's garment pixels unseen and fuse again; where that still leaves pixels
+    """Sweep a narrow range around the first mesh (its depth smoothed by `mvs.smooth_depth`) at
+    `refine_scale`, fuse what neighbours confirm at `refine_voxel_rel`, let the first mesh stand
+    in (but not on dark pixels) where the new one leaves a view's garment pixels unseen and fuse again; where that still leaves pixels
     unseen, the visual `hull`'s walls and the first mesh on dark pixels stand in (`unseen_fill`;
     `hull` None: not this second fill), fused once more. Returns the new mesh, its fused face
     count, the views and refined depth maps at refinement resolution, and the fractions of garment
