@@ -8,6 +8,8 @@
   included or not);
 - `match`, `map_images`, `reconstruct`: pair selection (exhaustive, retrieval, sequential),
   matching, incremental or global mapping, and the retry with guided matching;
+- `unmatched_images`, `rematch_unmatched`: images whose every pair came out of the matcher
+  with no matches, matched again on one thread;
 - `triangulate_given`: no mapping, the matches triangulated at given poses held fixed, and the
   given poses the matches contradict;
 - `single_image_model`: the reconstruction of a one-camera rig;
@@ -185,17 +187,80 @@ def match(pycolmap, cfg, database: Path, n_images: int, guided: bool, say=print)
         pycolmap.match_image_pairs(database, matching_options=matching,
                                    pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_list)),
                                    verification_options=verification, device=pycolmap.Device.cpu)
-        return
-    say(f"matching {n_images} images ({mode}{', guided' if guided else ''})")
-    if mode == "exhaustive":
-        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
-                                  device=pycolmap.Device.cpu)
     else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.loop_detection = False
-        pairing.overlap = 10
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
+        say(f"matching {n_images} images ({mode}{', guided' if guided else ''})")
+        if mode == "exhaustive":
+            pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.loop_detection = False
+            pairing.overlap = 10
+            pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+    rematch_unmatched(pycolmap, database, matching, verification, say)
+
+
+def unmatched_images(pycolmap, database: Path) -> dict[str, list[str]]:
+    """Images with keypoints whose every pair in the database holds no raw match: image name →
+    the names of the images it was paired with (only images with at least one pair)."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        matched = set()
+        pair_ids, matches = db.read_all_matches()
+        for pair_id, m in zip(pair_ids, matches):
+            if len(m):
+                matched.update(pycolmap.pair_id_to_image_pair(pair_id))
+        out = {}
+        for image_id in sorted(set(names) - matched):
+            if db.num_keypoints_for_image(image_id) == 0:
+                continue
+            partners = [names[o] for o in sorted(names) if o != image_id and db.exists_matches(image_id, o)]
+            if partners:
+                out[names[image_id]] = partners
+        return out
+    finally:
+        db.close()
+
+
+def rematch_unmatched(pycolmap, database: Path, matching, verification, say=print) -> dict[str, int]:
+    """Match again, on one thread, every pair of an image the matcher left with no match in any
+    of its pairs (`unmatched_images`): COLMAP's multi-threaded CPU matcher once stored a rig
+    camera's 15 pairs empty on a loaded machine, where a second pass matched 5 of them with 22-113
+    matches. Image name → raw matches it has afterwards; empty when every image has matches."""
+    lost = unmatched_images(pycolmap, database)
+    if not lost:
+        return {}
+    pairs = sorted({tuple(sorted((name, other))) for name, others in lost.items() for other in others})
+    say(f"{len(lost)} image(s) came out of matching with no match in any pair "
+        f"({', '.join(n[:-4] if n.endswith('.png') else n for n in lost)}); matching their "
+        f"{len(pairs)} pairs again on one thread")
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for a, b in pairs:
+            db.delete_matches(ids[a], ids[b])
+            if db.exists_two_view_geometry(ids[a], ids[b]):
+                db.delete_two_view_geometry(ids[a], ids[b])
+    finally:
+        db.close()
+    pair_list = database.parent / "rematch_pairs.txt"
+    pair_list.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    single = pycolmap.FeatureMatchingOptions(matching.todict())
+    single.num_threads = 1
+    pycolmap.match_image_pairs(database, matching_options=single,
+                               pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_list)),
+                               verification_options=verification, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(str(database))
+    try:
+        counts = {name: sum(len(db.read_matches(ids[name], ids[o])) for o in others if db.exists_matches(ids[name], ids[o]))
+                  for name, others in lost.items()}
+    finally:
+        db.close()
+    say("after matching again: " + ", ".join(f"{n[:-4] if n.endswith('.png') else n} {c} matches"
+                                              for n, c in counts.items()))
+    return counts
 
 
 def map_images(pycolmap, cfg, database: Path, images_dir: Path, out: Path, n_images: int, refine, say=print):

@@ -165,3 +165,60 @@ def test_given_extrinsics_still_run_sfm_for_its_artifacts(tiny_capture, tmp_path
                 registry=default_registry()) == 0
     out = capsys.readouterr().out
     assert "sfm          would run  never run" in out
+
+
+def _lose_matches(pycolmap, database: Path, name: str) -> int:
+    """Store every pair of image `name` with no match and an empty two-view geometry, as
+    COLMAP's multi-threaded matcher once left a rig camera; how many pairs it had matches in."""
+    db = pycolmap.Database.open(str(database))
+    ids = {im.name: im.image_id for im in db.read_all_images()}
+    had = 0
+    for other, j in ids.items():
+        if other == name or not db.exists_matches(ids[name], j):
+            continue
+        had += len(db.read_matches(ids[name], j)) > 0
+        db.delete_matches(ids[name], j)
+        db.write_matches(ids[name], j, np.zeros((0, 2), np.uint32))
+        if db.exists_two_view_geometry(ids[name], j):
+            db.delete_two_view_geometry(ids[name], j)
+        db.write_two_view_geometry(ids[name], j, pycolmap.TwoViewGeometry())
+    db.close()
+    return had
+
+
+def test_an_image_left_without_matches_is_matched_again(tiny_sfm, tmp_path):
+    """An image whose every pair holds no match is found and its pairs matched again; an intact
+    database is left as it is."""
+    import pycolmap
+
+    from stages import reconstruction
+
+    source = next((tiny_sfm / "stages" / "sfm").glob("*/colmap/database.db"))
+    database = tmp_path / "database.db"
+    shutil.copy(source, database)
+    matching, verification = pycolmap.FeatureMatchingOptions(), pycolmap.TwoViewGeometryOptions()
+    said = []
+    assert reconstruction.unmatched_images(pycolmap, database) == {}
+    assert reconstruction.rematch_unmatched(pycolmap, database, matching, verification, said.append) == {}
+    assert said == [] and not (tmp_path / "rematch_pairs.txt").exists()
+
+    db = pycolmap.Database.open(str(database))
+    before = {pycolmap.pair_id_to_image_pair(p): len(m) for p, m in zip(*db.read_all_matches())}
+    n_images = db.num_images()
+    cam05_id = db.read_image_with_name("cam05.png").image_id
+    db.close()
+    had = _lose_matches(pycolmap, database, "cam05.png")
+    assert had >= 2
+    lost = reconstruction.unmatched_images(pycolmap, database)
+    assert list(lost) == ["cam05.png"] and len(lost["cam05.png"]) == n_images - 1
+    counts = reconstruction.rematch_unmatched(pycolmap, database, matching, verification, said.append)
+    assert "no match in any pair (cam05); matching their" in said[0]
+    assert counts["cam05.png"] >= 30
+    db = pycolmap.Database.open(str(database))
+    after = {pycolmap.pair_id_to_image_pair(p): len(m) for p, m in zip(*db.read_all_matches())}
+    verified = db.num_verified_image_pairs()
+    db.close()
+    cam05 = {k for k in set(before) | set(after) if cam05_id in k}
+    assert sum(after.get(k, 0) > 0 for k in cam05) == had
+    assert {k: v for k, v in after.items() if k not in cam05} == {k: v for k, v in before.items() if k not in cam05}
+    assert verified > 0 and reconstruction.unmatched_images(pycolmap, database) == {}
