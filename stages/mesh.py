@@ -3,7 +3,8 @@ TSDF fusion (open3d) and clean-up (pymeshlab).
 
 Per registered camera: the shots of the best-lit lighting pattern(s) shared by every camera
 are undistorted (OpenCV) and resized to `depth_scale`; a visual hull carved from the masks (a
-voxel outside the masks of up to `hull_reject_rel` of the views stays) bounds each pixel's depth
+voxel outside the masks of up to `hull_reject_rel` of the views stays, or in holes the masks
+enclose that do not look like the stage, of up to `hull_hole_reject_rel`) bounds each pixel's depth
 search; a sweep of `num_depths` hypotheses behind the hull's front
 surface is scored by ZNCC against `num_sources` neighbouring views; depths that neighbouring
 depth maps confirm are fused into a TSDF whose zero surface is meshed. Only observed voxels are
@@ -97,6 +98,8 @@ class MeshConfig:
     """Hull voxels, long side"""
     hull_reject_rel: float = option(0.05)
     """Kept if carved by ≤ x views"""
+    hull_hole_reject_rel: float = option(0.25)
+    """Kept if in a mask's holes in ≤ x views"""
     mask_dilate_px: int = option(3)
     """Mask dilation, px"""
     voxel_rel: float = option(0.005)
@@ -121,7 +124,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "10"
+    version = "11"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 
@@ -287,6 +290,8 @@ class Mesh(Stage):
             problems.append(f"dark_rel={cfg.dark_rel} (0 ≤ dark_rel < 1)")
         if not 0 <= cfg.hull_reject_rel < 0.5:
             problems.append(f"hull_reject_rel={cfg.hull_reject_rel} (0 ≤ hull_reject_rel < 0.5)")
+        if not 0 <= cfg.hull_hole_reject_rel < 1:
+            problems.append(f"hull_hole_reject_rel={cfg.hull_hole_reject_rel} (0 ≤ hull_hole_reject_rel < 1)")
         if cfg.max_hole_rel < 0:
             problems.append(f"max_hole_rel={cfg.max_hole_rel} (at least 0)")
         if cfg.voxel_rel <= 0 or cfg.depth_range_rel <= 0:

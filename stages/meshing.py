@@ -117,13 +117,18 @@ def carve_hull(views, cfg, device, points: np.ndarray | None = None) -> mvs.Hull
         half = 0.6 * float(np.mean(np.linalg.norm(centres - centre, axis=1)))
         lo, hi = centre - half, centre + half
     max_reject = int(cfg.hull_reject_rel * len(views))
-    coarse = mvs.visual_hull(views, lo, hi, 64, device=device, max_reject=max_reject)
+    holes = [mvs.enclosed_holes(v.mask, None if v.image is None else v.image[..., 0]) if v.mask is not None else None
+             for v in views]
+    max_hole_reject = int(cfg.hull_hole_reject_rel * len(views))
+    coarse = mvs.visual_hull(views, lo, hi, 64, device=device, max_reject=max_reject, holes=holes,
+                             max_hole_reject=max_hole_reject)
     if not coarse.occupancy.any():
         raise StageInputError("mesh: the masks' visual hull is empty; the masks and sfm poses disagree "
                               "(check ingest masks and sfm reprojection error)")
     c_lo, c_hi = coarse.occupied_bounds()
     pad = 2 * coarse.voxel
-    return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device, max_reject=max_reject)
+    return mvs.visual_hull(views, c_lo - pad, c_hi + pad, cfg.hull_resolution, device=device, max_reject=max_reject,
+                           holes=holes, max_hole_reject=max_hole_reject)
 
 
 def region_hull(cfg, region=None, points: np.ndarray | None = None) -> mvs.Hull:

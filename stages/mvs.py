@@ -121,14 +121,21 @@ class Hull:
 
 
 def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: int,
-                device: torch.device | None = None, min_seen: float = 0.2, max_reject: int = 0) -> Hull:
+                device: torch.device | None = None, min_seen: float = 0.2, max_reject: int = 0,
+                holes: list[np.ndarray | None] | None = None, max_hole_reject: int = 0) -> Hull:
     """Carve the box [lo, hi] (longest side split into `resolution` voxels) with the views'
     masks: a voxel stays when at most `max_reject` of the views that see it (in front, inside
     their image) have it outside their mask, and at least a `min_seen` fraction of the views (and
     2) see it, so that space outside most frusta is not left standing. A `max_reject` of 1 or more
     keeps what one view's mask wrongly leaves out (a dark inside of a collar taken for
     background) at the price of a looser hull where only that many views carve; never beyond the
-    box of the voxels no view carves, so the hull's extent is the strict one."""
+    box of the voxels no view carves, so the hull's extent is the strict one.
+
+    With `holes` (per view, background its mask encloses, e.g. `enclosed_holes`, or None) a
+    voxel in a view's hole is weaker evidence: it stays while at most `max_reject` views have it
+    in their outer background and at most `max_hole_reject` views (the outer ones included) have
+    it outside their mask. The inside of a collar seen from above lies in a hole of every upper
+    view; a gap between columns that most views see through is still carved."""
     device = device or default_device()
     lo = np.asarray(lo, np.float64)
     hi = np.asarray(hi, np.float64)
@@ -141,7 +148,9 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
     alive = torch.arange(len(pts), device=device)  # voxels not yet carved by more than max_reject views
     seen = torch.zeros(len(pts), dtype=torch.int32, device=device)
     rejected = torch.zeros(len(pts), dtype=torch.int32, device=device)
-    for v in views:
+    in_holes = torch.zeros(len(pts), dtype=torch.int32, device=device)
+    holes = holes if holes is not None else [None] * len(views)
+    for v, hole in zip(views, holes):
         R, t, K = (torch.as_tensor(a, dtype=torch.float32, device=device) for a in (v.R, v.t, v.K))
         mask = torch.as_tensor(np.ascontiguousarray(v.mask), device=device).reshape(-1)
         pc = pts[alive] @ R.T + t
@@ -151,20 +160,54 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < v.width) & (uv[:, 1] >= 0) & (uv[:, 1] < v.height)
         flat = torch.where(ok, uv[:, 1] * v.width + uv[:, 0], torch.zeros_like(uv[:, 0]))
         seen[alive] += ok.int()
-        rejected[alive] += (ok & ~mask[flat]).int()
-        alive = alive[rejected[alive] <= max_reject]
+        out = ok & ~mask[flat]
+        if hole is not None:
+            in_hole = out & torch.as_tensor(np.ascontiguousarray(hole), device=device).reshape(-1)[flat]
+            in_holes[alive] += in_hole.int()
+            out &= ~in_hole
+        rejected[alive] += out.int()
+        keep = rejected[alive] <= max_reject
+        if any(h is not None for h in holes):
+            keep &= rejected[alive] + in_holes[alive] <= max(max_hole_reject, max_reject)
+        alive = alive[keep]
     enough = seen >= max(2, int(np.ceil(min_seen * len(views))))
     inside = torch.zeros(len(pts), dtype=torch.bool, device=device)
     inside[alive] = True
     occ = (inside & enough).reshape(int(dims[2]), int(dims[1]), int(dims[0])).cpu().numpy()
-    if max_reject > 0:  # not beyond the box of what no view carves: the hull's extent stays
-        strict = np.argwhere(((rejected == 0) & enough).reshape(occ.shape).cpu().numpy())
+    if max(max_reject, max_hole_reject) > 0:  # not beyond the box of what no view carves: the hull's extent stays
+        strict = np.argwhere(((rejected + in_holes == 0) & enough).reshape(occ.shape).cpu().numpy())
         box = np.zeros_like(occ)
         if len(strict):
             (z0, y0, x0), (z1, y1, x1) = strict.min(axis=0), strict.max(axis=0) + 1
             box[z0:z1, y0:y1, x0:x1] = True
         occ &= box
     return Hull(occupancy=occ, lo=lo, voxel=voxel)
+
+
+def enclosed_holes(mask: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+    """The background `mask` encloses: every 4-connected region outside it that does not touch
+    the image border. With `image` (H, W, any monotone brightness) only the holes that do not look
+    like the background around the mask: whose median lies outside the 1st-99th percentile of the
+    image there. The dark inside of a collar is darker than the garment but brighter than a dark
+    stage; a gap between columns shows the stage itself."""
+    import cv2
+
+    count, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
+    if count <= 1:
+        return np.zeros(mask.shape, bool)
+    x, y, w, h = (stats[:, k] for k in range(4))
+    border = (x == 0) | (y == 0) | (x + w == mask.shape[1]) | (y + h == mask.shape[0])
+    border[0] = True  # label 0: the mask itself
+    holes = ~border[labels]
+    outer = ~mask & ~holes
+    if image is None or not holes.any() or not outer.any():
+        return holes
+    lo, hi = np.percentile(image[outer], [1, 99])
+    keep = np.zeros(count, bool)
+    for k in np.nonzero(~border)[0]:
+        med = float(np.median(image[labels == k]))
+        keep[k] = med < lo or med > hi
+    return keep[labels]
 
 
 def _pixel_rays(view: View, device) -> torch.Tensor:

@@ -112,6 +112,10 @@ def test_bad_settings_are_input_errors(tmp_path):
                    MeshConfig(refine_smooth_px=-1.0))
     with pytest.raises(StageInputError, match="refine_smooth_px=-1.0"):
         Mesh().run(ctx)
+    ctx = _context(tmp_path / "holes", {"cam00": {"registered": True}, "cam01": {"registered": True}},
+                   MeshConfig(hull_hole_reject_rel=1.0))
+    with pytest.raises(StageInputError, match=r"hull_hole_reject_rel=1.0 \(0 ≤ hull_hole_reject_rel < 1\)"):
+        Mesh().run(ctx)
 
 
 def test_matching_never_uses_test_patterns():

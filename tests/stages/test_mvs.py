@@ -218,6 +218,67 @@ def test_visual_hull_keeps_what_up_to_max_reject_masks_leave_out(sphere_rig):
     assert all(np.allclose(a, b) for a, b in zip(robust.occupied_bounds(), strict.occupied_bounds()))
 
 
+def test_enclosed_holes_are_the_background_the_mask_surrounds():
+    mask = np.zeros((12, 16), bool)
+    mask[2:10, 2:14] = True
+    mask[4:7, 4:7] = False  # enclosed
+    mask[4:8, 9:11] = False  # enclosed
+    mask[5:8, 12:14] = False  # a notch open to the background around the mask
+    edge = np.zeros((6, 6), bool)
+    edge[:, :4] = True
+    edge[0:2, 1:3] = False  # background on the image border
+    expected = np.zeros_like(mask)
+    expected[4:7, 4:7] = True
+    expected[4:8, 9:11] = True
+    assert (mvs.enclosed_holes(mask) == expected).all()
+    # With an image: a hole as dark as the stage around the mask is background (a gap between
+    # columns); one brighter than it (the shadowed inside of a collar) is kept.
+    image = np.where(mask, 50.0, 0.0) + 0.01 * np.arange(mask.size).reshape(mask.shape) % 1.0
+    image[4:8, 9:11] = 5.0
+    only_bright = np.zeros_like(mask)
+    only_bright[4:8, 9:11] = True
+    assert (mvs.enclosed_holes(mask, image) == only_bright).all()
+    assert not mvs.enclosed_holes(edge).any()
+    assert not mvs.enclosed_holes(np.zeros((4, 4), bool)).any() and not mvs.enclosed_holes(np.ones((4, 4), bool)).any()
+
+
+def test_a_hole_inside_the_outline_is_weaker_evidence_than_the_background_around_it(sphere_rig):
+    # Three of twelve views lose a disc inside the sphere's outline (a dark inside of a collar
+    # taken for background). Counted as background, they cut a tunnel through the hull that one
+    # allowed rejection does not close; counted as holes (up to three views) the hull is whole.
+    # The same discs cut from the outline (open to the background) still carve.
+    views, _ = sphere_rig
+    import cv2
+
+    cpu = torch.device("cpu")
+    holed = [mvs.View(v.K, v.R, v.t, v.width, v.height, mask=v.mask.copy()) for v in views]
+    for k in (0, 4, 8):
+        cv2.circle(holed[k].mask.view(np.uint8), (W // 2, H // 2), 8, 0, -1)
+    holes = [mvs.enclosed_holes(v.mask) for v in holed]
+    assert holes[0].sum() > 150 and not holes[1].any()
+
+    def hull(vs, **kw):
+        return mvs.visual_hull(vs, [-1, -1, -1], [1, 1, 1], 48, device=cpu, max_reject=1, **kw)
+
+    whole, tunnel = hull(views), hull(holed)
+    kept = hull(holed, holes=holes, max_hole_reject=3)
+    strict_holes = hull(holed, holes=holes, max_hole_reject=2)
+    centre = tuple(n // 2 for n in whole.occupancy.shape)
+    assert whole.occupancy[centre] and kept.occupancy[centre] and not tunnel.occupancy[centre]
+    assert (kept.occupancy == whole.occupancy).all()
+    # Allowing two hole views: the centre, in all three, is carved; what two carve stays.
+    assert not strict_holes.occupancy[centre]
+    assert (tunnel.occupancy <= strict_holes.occupancy).all() and (strict_holes.occupancy <= kept.occupancy).all()
+    assert strict_holes.occupancy.sum() > tunnel.occupancy.sum()
+    # Cut from the outline instead, the same three views carve whatever the hole allowance.
+    notched = [mvs.View(v.K, v.R, v.t, v.width, v.height, mask=v.mask.copy()) for v in holed]
+    for k in (0, 4, 8):
+        notched[k].mask[H // 2 - 3:H // 2 + 3, :W // 2] = False
+    notch_holes = [mvs.enclosed_holes(v.mask) for v in notched]
+    assert not notch_holes[0].any()
+    assert not hull(notched, holes=notch_holes, max_hole_reject=3).occupancy[centre]
+
+
 def test_tsdf_fusion_of_exact_depths_gives_the_sphere(sphere_rig):
     views, depths = sphere_rig
     V, faces, _ = mvs.fuse_tsdf(views, depths, voxel=0.02, trunc=0.06)
