@@ -150,6 +150,7 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
     rejected = torch.zeros(len(pts), dtype=torch.int32, device=device)
     in_holes = torch.zeros(len(pts), dtype=torch.int32, device=device)
     holes = holes if holes is not None else [None] * len(views)
+    max_outside = max(max_hole_reject, max_reject) if any(h is not None for h in holes) else None
     for v, hole in zip(views, holes):
         R, t, K = (torch.as_tensor(a, dtype=torch.float32, device=device) for a in (v.R, v.t, v.K))
         mask = torch.as_tensor(np.ascontiguousarray(v.mask), device=device).reshape(-1)
@@ -167,8 +168,8 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
             out &= ~in_hole
         rejected[alive] += out.int()
         keep = rejected[alive] <= max_reject
-        if any(h is not None for h in holes):
-            keep &= rejected[alive] + in_holes[alive] <= max(max_hole_reject, max_reject)
+        if max_outside is not None:
+            keep &= rejected[alive] + in_holes[alive] <= max_outside
         alive = alive[keep]
     enough = seen >= max(2, int(np.ceil(min_seen * len(views))))
     inside = torch.zeros(len(pts), dtype=torch.bool, device=device)
