@@ -133,8 +133,8 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray, resolution: i
 
     With `holes` (per view, background its mask encloses, e.g. `enclosed_holes`, or None) a
     voxel in a view's hole is weaker evidence: it stays while at most `max_reject` views have it
-    in their outer background and at most `max_hole_reject` views (the outer ones included) have
-    it outside their mask. The inside of a collar seen from above lies in a hole of every upper
+    in their outer background and at most max(`max_hole_reject`, `max_reject`) views (the outer
+    ones included) have it outside their mask. The inside of a collar seen from above lies in a hole of every upper
     view; a gap between columns that most views see through is still carved."""
     device = device or default_device()
     lo = np.asarray(lo, np.float64)

@@ -234,7 +234,7 @@ def rematch_unmatched(pycolmap, database: Path, matching, verification, say=prin
         return {}
     pairs = sorted({tuple(sorted((name, other))) for name, others in lost.items() for other in others})
     say(f"{len(lost)} image(s) came out of matching with no match in any pair "
-        f"({', '.join(n[:-4] if n.endswith('.png') else n for n in lost)}); matching their "
+        f"({', '.join(Path(n).stem for n in lost)}); matching their "
         f"{len(pairs)} pairs again on one thread")
     db = pycolmap.Database.open(str(database))
     try:
@@ -258,8 +258,7 @@ def rematch_unmatched(pycolmap, database: Path, matching, verification, say=prin
                   for name, others in lost.items()}
     finally:
         db.close()
-    say("after matching again: " + ", ".join(f"{n[:-4] if n.endswith('.png') else n} {c} matches"
-                                              for n, c in counts.items()))
+    say("after matching again: " + ", ".join(f"{Path(n).stem} {c} matches" for n, c in counts.items()))
     return counts
 
 
