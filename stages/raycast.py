@@ -113,6 +113,7 @@ class MeshCaster:
         import open3d as o3d
 
         self._o3d = o3d
+        self.smoothing = smoothing
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         self.vertex_normals = ps.smooth_vertex_normals(ps.vertex_normals(self.vertices, self.faces), self.faces,
@@ -125,6 +126,27 @@ class MeshCaster:
         self.bbox_min = self.vertices.min(axis=0)
         self.bbox_max = self.vertices.max(axis=0)
         self.diagonal = float(np.linalg.norm(self.bbox_max - self.bbox_min))
+        self._cell_boxes: dict = {}
+
+    def cell_boxes(self, cells: int = 8) -> np.ndarray:
+        """Boxes (K, 2, 3) (min, max corners) that together hold every triangle: the bounding
+        box split into `cells`³ cells, each triangle given to the cell of its centroid, and each
+        non-empty cell's box the bounds of its triangles. A ray that misses every box misses the
+        mesh; a garment fills a few of the cells, so their image is much smaller than the whole
+        box's."""
+        if cells not in self._cell_boxes and not len(self.faces):
+            self._cell_boxes[cells] = np.zeros((0, 2, 3))
+        if cells not in self._cell_boxes:
+            tri = self.vertices[self.faces]  # (F, 3, 3)
+            span = np.maximum(self.bbox_max - self.bbox_min, 1e-12)
+            cell = np.clip(((tri.mean(axis=1) - self.bbox_min) / span * cells).astype(np.int64), 0, cells - 1)
+            key = (cell[:, 0] * cells + cell[:, 1]) * cells + cell[:, 2]
+            order = np.argsort(key, kind="stable")
+            starts = np.r_[0, np.nonzero(np.diff(key[order]))[0] + 1]
+            lo = np.minimum.reduceat(tri.min(axis=1)[order], starts, axis=0)
+            hi = np.maximum.reduceat(tri.max(axis=1)[order], starts, axis=0)
+            self._cell_boxes[cells] = np.stack([lo, hi], axis=1)
+        return self._cell_boxes[cells]
 
     @classmethod
     def from_ply(cls, path, smoothing: int = 0) -> MeshCaster:

@@ -16,8 +16,13 @@
   field's features) and every light's response while that light does not move, so animating
   intensities and colours costs one weighted sum; only moving lights are re-shaded. The student
   is baked: its MLP and the field's view-independent heads run once per texel, not per pixel.
-- Overlap: the geometry pass of frame t+1 runs while the neural pass of frame t does (open3d
-  and numpy release the GIL); torch uses `neural_threads` intra-op threads meanwhile.
+- Overlap: the geometry pass of frame t+1 runs in a worker thread while the neural pass of frame t
+  does; torch uses `neural_threads` intra-op threads meanwhile. Torch and numpy release the GIL in
+  their kernels, Open3D's ray queries do not (a cast in the thread would stop the neural pass for
+  as long), so the ray queries run in a child process (`ray_worker.RayWorker`), which traces
+  frame t+2's primary rays and the shadow rays of its moving lights while the thread finishes
+  frame t+1. Only the pixels inside the image of the mesh's cell boxes (`MeshCaster.cell_boxes`)
+  are cast.
 - Progressive refinement (`mode="progressive"`): the student renders while the view moves;
   once it holds still, each frame replaces the student's features of the next `refine_rays`
   pixels by the full field's (and re-shades those pixels), until the whole frame is the full
@@ -34,10 +39,12 @@ import numpy as np
 import torch
 
 from ..raycast import MeshCaster, camera_rays
+from .ray_worker import worker_for
 from .student import BakedStudent
 from .timeline import FrameLights
 
 MODES = ("full", "student", "progressive")
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # min/max per axis
 
 
 def pick_device(name: str) -> str:
@@ -76,8 +83,10 @@ class TexelShadows:
     shadow rays) and forgotten when it moves or goes off. Texels are `texels_per_edge` to a mesh edge, so
     shadow edges are as sharp as the texture (the render stage scores this path)."""
 
-    def __init__(self, caster: MeshCaster, texture, offset: float, nthreads: int = 0, hold_frames: int = 1):
+    def __init__(self, caster: MeshCaster, texture, offset: float, nthreads: int = 0, hold_frames: int = 1,
+                 visibility=None):
         self.caster, self.offset, self.nthreads, self.hold_frames = caster, offset, nthreads, hold_frames
+        self.visibility = visibility  # a ray worker's visibility query (None: `caster.visibility`)
         self.points, self.normals = texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
         self._cache: dict = {}
         self._seen: set = set()
@@ -95,7 +104,8 @@ class TexelShadows:
         if todo:
             both = np.concatenate([self.normals, -self.normals])
             pts = np.concatenate([self.points, self.points])
-            v = self.caster.visibility(pts, both, pos[todo], is_point[todo], self.offset, nthreads=self.nthreads)
+            v = (self.visibility or self.caster.visibility)(pts, both, pos[todo], is_point[todo], self.offset,
+                                                            nthreads=self.nthreads)
             for col, k in enumerate(todo):
                 out[keys[k]] = torch.from_numpy(np.ascontiguousarray(v[:, col].reshape(2, -1)))
         self._cache, self._seen = out, set(keys)
@@ -104,12 +114,15 @@ class TexelShadows:
 
 class GeometryPass:
     def __init__(self, caster: MeshCaster, shadow_offset: float, bbox_margin: float, need_near_far: bool,
-                 nthreads: int = 0, prepare=None, texture=None, texel_hold_frames: int = 1, mesh_normals: bool = True):
+                 nthreads: int = 0, prepare=None, texture=None, texel_hold_frames: int = 1, mesh_normals: bool = True,
+                 worker=None):
         self.caster = caster
+        self.worker = worker  # a `RayWorker`: the ray queries run in its process (None: in this thread)
         self.mesh_normals = mesh_normals  # smooth normals per hit (the full field's shading needs them)
         self.prepare = prepare
         self.texture = texture
-        self.texel_shadows = (TexelShadows(caster, texture, shadow_offset, nthreads, texel_hold_frames)
+        self.texel_shadows = (TexelShadows(caster, texture, shadow_offset, nthreads, texel_hold_frames,
+                                           self._visibility if worker is not None else None)
                               if texture is not None else None)
         self.nthreads = nthreads
         self.shadow_offset = shadow_offset
@@ -119,26 +132,73 @@ class GeometryPass:
         self._pose = None
         self._hits = None
         self._vis: dict = {}
+        self._ahead: dict = {}  # pose key → (light keys, ticket, centre, candidates, dirs): traces sent ahead
+
+    def _visibility(self, *args, **kwargs) -> np.ndarray:
+        if self.worker is None:
+            return self.caster.visibility(*args, **kwargs)
+        return self.worker.call("visibility", *args, **kwargs)
+
+    def _primary(self, cam: dict) -> tuple:
+        R = np.asarray(cam["R"], np.float64)
+        centre = -R.T @ np.asarray(cam["t"], np.float64)
+        cand = self._candidates(cam, R, centre)
+        dirs = self._camera_dirs(cam)
+        return centre, cand, (dirs if cand is None else dirs[cand]) @ R
+
+    def prefetch(self, cam: dict, pose_key: tuple, frame: FrameLights, now: tuple | None = None,
+                 lights_now: FrameLights | None = None) -> None:
+        """With a ray worker, start tracing the next frame (camera `cam` at `pose_key`, lights
+        `frame`) while this one is made: its primary hits and the shadow rays of its lights that
+        will need them (all that are on, or with texel shadows the ones not on at the same
+        position in `lights_now`, the frame at pose `now`). `run` takes the result when it
+        reaches that pose, and traces whatever else it needs itself."""
+        if self.worker is None or pose_key == now or pose_key in self._ahead:
+            return
+        self.cancel(keep=now)  # a trace for any other pose will not be used
+        lights = frame.lights
+        on = [k for k, lid in enumerate(lights.ids) if np.any(frame.weights[k] > 0)]
+        keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+        if self.texel_shadows is not None and lights_now is not None:
+            held = {_light_key(lights_now.lights.ids[k], lights_now.lights.pos[k])
+                    for k in range(len(lights_now.lights.ids)) if np.any(lights_now.weights[k] > 0)}
+            pick = [i for i, key in enumerate(keys) if key not in held]
+        else:
+            pick = list(range(len(keys)))
+        idx = [on[i] for i in pick]
+        centre, cand, dirs = self._primary(cam)
+        ticket = self.worker.submit("trace", centre[None], dirs, self.nthreads, self.mesh_normals, lights.pos[idx],
+                                    lights.is_point[idx], self.shadow_offset)
+        self._ahead[pose_key] = ([keys[i] for i in pick], ticket, centre, cand, dirs)
+
+    def cancel(self, keep: tuple | None = None) -> None:
+        """Drop the traces sent ahead that were not used (but the one for pose `keep`)."""
+        for key in [k for k in self._ahead if k != keep]:
+            self.worker.drop(self._ahead.pop(key)[1])
 
     def _candidates(self, cam: dict, R: np.ndarray, centre: np.ndarray) -> np.ndarray | None:
-        """Pixels inside the image rectangle of the mesh's bounding box (a pinhole camera with
-        the box in front), or None: every pixel. Rays outside it cannot hit the mesh."""
+        """Pixels inside the image rectangle of one of the mesh's cell boxes
+        (`MeshCaster.cell_boxes`; a pinhole camera with every box in front), or None: every
+        pixel. Rays outside them cannot hit the mesh."""
         if any(float(v) != 0.0 for v in (cam.get("distortion") or [])):
             return None
-        lo, hi = self.caster.bbox_min, self.caster.bbox_max
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        boxes = self.caster.cell_boxes()
+        corners = boxes[:, _CORNERS, np.arange(3)]  # (K, 8, 3)
         pc = (corners - centre) @ R.T
-        if np.any(pc[:, 2] <= 1e-6):
+        if np.any(pc[..., 2] <= 1e-6):
             return None
-        u = cam["fx"] * pc[:, 0] / pc[:, 2] + cam["cx"]
-        v = cam["fy"] * pc[:, 1] / pc[:, 2] + cam["cy"]
+        u = cam["fx"] * pc[..., 0] / pc[..., 2] + cam["cx"]
+        v = cam["fy"] * pc[..., 1] / pc[..., 2] + cam["cy"]
         w, h = int(cam["width"]), int(cam["height"])
-        x0, x1 = max(0, int(np.floor(u.min())) - 1), min(w - 1, int(np.ceil(u.max())) + 1)
-        y0, y1 = max(0, int(np.floor(v.min())) - 1), min(h - 1, int(np.ceil(v.max())) + 1)
-        if x0 > x1 or y0 > y1:
-            return np.zeros(0, np.int64)
-        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        return (ys * w + xs).reshape(-1)
+        x0 = np.maximum(0, np.floor(u.min(1)).astype(np.int64) - 1)
+        x1 = np.minimum(w - 1, np.ceil(u.max(1)).astype(np.int64) + 1)
+        y0 = np.maximum(0, np.floor(v.min(1)).astype(np.int64) - 1)
+        y1 = np.minimum(h - 1, np.ceil(v.max(1)).astype(np.int64) + 1)
+        mask = np.zeros((h, w), bool)
+        for a, b, c, d in zip(y0.tolist(), y1.tolist(), x0.tolist(), x1.tolist()):
+            if a <= b and c <= d:
+                mask[a:b + 1, c:d + 1] = True
+        return np.flatnonzero(mask)
 
     def _camera_dirs(self, cam: dict) -> np.ndarray:
         key = tuple(float(cam[k]) for k in ("width", "height", "fx", "fy", "cx", "cy")) + \
@@ -151,13 +211,17 @@ class GeometryPass:
     def run(self, cam: dict, pose_key: tuple, frame: FrameLights) -> Geometry:
         t0 = time.perf_counter()
         c0 = time.thread_time()
+        traced = {}
         if pose_key != self._pose:
-            R = np.asarray(cam["R"], np.float64)
-            centre = -R.T @ np.asarray(cam["t"], np.float64)
-            cand = self._candidates(cam, R, centre)
-            dirs = self._camera_dirs(cam)
-            dirs = (dirs if cand is None else dirs[cand]) @ R
-            hits = self.caster.cast_hits(centre[None], dirs, self.nthreads, smooth=self.mesh_normals)
+            if pose_key in self._ahead:
+                traced_keys, ticket, centre, cand, dirs = self._ahead.pop(pose_key)
+                hits, v = self.worker.result(ticket)
+                traced = {key: v[:, col] for col, key in enumerate(traced_keys)} if v is not None else {}
+            else:
+                centre, cand, dirs = self._primary(cam)
+                hits = (self.caster.cast_hits(centre[None], dirs, self.nthreads, smooth=self.mesh_normals)
+                        if self.worker is None else
+                        self.worker.call("cast_hits", centre[None], dirs, self.nthreads, smooth=self.mesh_normals))
             d = dirs[hits["pix"]]
             if cand is not None:
                 hits["pix"] = cand[hits["pix"]]
@@ -196,12 +260,14 @@ class GeometryPass:
                 ids, w = hits["rays"]["texel_ids"], hits["rays"]["texel_w"]
                 v = torch.take(texel[key], hits["side"][:, None] * texel[key].shape[1] + ids)  # (R, 3), the hit's side
                 vis[key] = (v * w).sum(1)
+            elif key in traced:
+                vis[key] = torch.from_numpy(np.ascontiguousarray(traced[key]))
             else:
                 todo.append((k, key))
         if todo and len(hits["pix"]):
             idx = [k for k, _ in todo]
-            v = self.caster.visibility(hits["points"], hits["normal"], lights.pos[idx], lights.is_point[idx],
-                                      self.shadow_offset, nthreads=self.nthreads)
+            v = self._visibility(hits["points"], hits["normal"], lights.pos[idx], lights.is_point[idx],
+                                 self.shadow_offset, nthreads=self.nthreads)
             for col, (_, key) in enumerate(todo):
                 vis[key] = torch.from_numpy(np.ascontiguousarray(v[:, col]))
         elif todo:
@@ -380,11 +446,13 @@ class Renderer:
                  neural_threads: int = 1):
         self.neural = NeuralPass(model, extra, student, device, mixed_precision, mode, refine_rays, caster=caster)
         # With overlap, the geometry thread also blends the baked student's texels for a new pose.
+        # With overlap, the ray queries run in a child process (Open3D holds the GIL while it traces).
         self.geometry = GeometryPass(caster, extra["shadow_offset"], extra["bbox_margin"],
                                      not extra.get("mesh_guided", True), nthreads=1 if overlap else 0,
                                      prepare=self.neural.prepare if overlap else None,
                                      texture=student.texture if student is not None and mode != "full" else None,
-                                     mesh_normals=mode != "student" or self.neural.baked is None)
+                                     mesh_normals=mode != "student" or self.neural.baked is None,
+                                     worker=worker_for(caster) if overlap else None)
         self.intensities = intensities
         self.overlap = overlap
         self.neural_threads = neural_threads
@@ -400,7 +468,11 @@ class Renderer:
 
         def geometry(i):
             t = float(times[i])
-            return self.geometry.run(path.at(t), path.pose_key(t), timeline.at(t, self.intensities))
+            key, frame = path.pose_key(t), timeline.at(t, self.intensities)
+            if pool and i + 1 < len(times):  # the ray worker traces the next frame meanwhile
+                t1 = float(times[i + 1])
+                self.geometry.prefetch(path.at(t1), path.pose_key(t1), timeline.at(t1, self.intensities), key, frame)
+            return self.geometry.run(path.at(t), key, frame)
 
         pool = ThreadPoolExecutor(max_workers=1) if self.overlap else None
         try:
@@ -427,6 +499,7 @@ class Renderer:
         finally:
             if pool:
                 pool.shutdown(wait=True)
+            self.geometry.cancel()
             torch.set_num_threads(old_threads)
         return records
 

@@ -12,6 +12,7 @@ from stages.radiance.data import LightTable
 from stages.radiance.encoding import sh_encode
 from stages.radiance.field import FieldSpec, GarmentField
 from stages.raycast import MeshCaster
+from stages.render.ray_worker import RayWorker, worker_for
 from stages.render.realtime import GeometryPass, TexelShadows
 from stages.render.student import BakedStudent, Student, StudentSpec
 from stages.render.timeline import FrameLights
@@ -208,3 +209,121 @@ def test_geometry_pass_uses_texel_shadows_only_for_lights_that_hold_still():
     # frame 0: both lights by shadow rays; frame 1: the key light's texels once, the spot by rays;
     # frame 2: only the spot by rays
     assert calls[0] < n_tex and n_tex in calls[1:3] and calls.count(n_tex) == 1 and len(calls) == 4
+
+
+def test_cell_boxes_hold_every_triangle_and_the_frame_casts_only_their_image():
+    # two small sheets at opposite corners of a 2 m box: the whole box fills the image, its
+    # cells' boxes only two patches of it
+    Va, Fa = _grid(4, 0.2, z=0.0)
+    Vb, Fb = _grid(4, 0.2, z=0.6)
+    V = np.concatenate([Va + [-0.7, -0.7, 0.0], Vb + [0.7, 0.7, 0.0]])
+    F = np.concatenate([Fa, Fb + len(Va)])
+    caster = MeshCaster(V, F)
+    boxes = caster.cell_boxes()
+    tri = V[F]
+    inside = ((tri.min(1)[:, None] >= boxes[None, :, 0] - 1e-12) &
+              (tri.max(1)[:, None] <= boxes[None, :, 1] + 1e-12)).all(2).any(1)
+    assert inside.all() and 2 <= len(boxes) <= 16
+    geo = GeometryPass(caster, 1e-3, 0.05, False)
+    cam = {"width": 128, "height": 96, "fx": 60.0, "fy": 60.0, "cx": 63.5, "cy": 47.5, "distortion": [],
+           "R": [[1, 0, 0], [0, -1, 0], [0, 0, -1]], "t": [0.05, -0.02, 2.5]}
+    R = np.asarray(cam["R"], np.float64)
+    centre = -R.T @ np.asarray(cam["t"], np.float64)
+    cand = geo._candidates(cam, R, centre)
+    every = geo._camera_dirs(cam) @ R
+    ref = caster.cast_hits(centre[None], every)
+    assert len(ref["pix"]) > 50
+    assert np.isin(ref["pix"], cand).all()  # no pixel that sees the mesh is left out
+    # the whole box's image would be some 50 × 50 pixels; the two cells' about 3 × the hits
+    assert len(cand) < 4 * len(ref["pix"]) and len(cand) < 0.05 * cam["width"] * cam["height"]
+    out = geo.run(cam, ("pose",), FrameLights(LightTable(ids=["a"], pos=np.array([[0.0, 0.0, 3.0]]),
+                                                         is_point=np.array([True]), intensity=np.ones((1, 3))),
+                                              np.ones((1, 3))))
+    assert np.array_equal(out.pix, ref["pix"])
+    assert np.allclose(out.rays["t_hit"].numpy(), ref["t"], atol=1e-6)
+    # a camera inside the box (a box behind it): every pixel is a candidate
+    inside_cam = dict(cam, t=[0.0, 0.0, 0.0])
+    R2 = np.asarray(inside_cam["R"], np.float64)
+    assert geo._candidates(inside_cam, R2, -R2.T @ np.zeros(3)) is None
+
+
+def test_ray_worker_answers_as_the_caster_does_by_ticket_and_says_when_it_fails():
+    V, F = _sheet_with_occluder()
+    caster = MeshCaster(V, F)
+    worker = RayWorker(caster)
+    try:
+        rng = np.random.default_rng(3)
+        o = np.array([[0.05, -0.1, 1.0]])
+        d = rng.normal(size=(5000, 3)) * [0.4, 0.4, 0.0] + [0.0, 0.0, -1.0]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        # a large request sent while a large answer waits unread (each far over a pipe's buffer)
+        pts = np.concatenate([rng.uniform(-0.5, 0.5, (200_000, 2)), np.zeros((200_000, 1))], 1)
+        up = np.tile([0.0, 0.0, 1.0], (200_000, 1))
+        light = np.array([[0.2, 0.2, 1.0], [-0.3, 0.1, 0.8]])
+        t_vis = worker.submit("visibility", pts, up, light, np.array([True, True]), 1e-3, nthreads=1)
+        t_cast = worker.submit("cast_hits", o, d, 1, smooth=True)
+        t_trace = worker.submit("trace", o, d, 1, False, light, np.array([True, True]), 1e-3)
+        t_dropped = worker.submit("cast_hits", o, d[:10], 1)
+        worker.drop(t_dropped)
+        # answers taken in another order than sent
+        hits, vis = worker.result(t_trace)
+        ref = caster.cast_hits(o, d, 1, smooth=True)
+        got = worker.result(t_cast)
+        assert set(got) == set(ref) and all(np.array_equal(got[k], ref[k]) for k in ref)
+        flat = caster.cast_hits(o, d, 1, smooth=False)
+        assert all(np.array_equal(hits[k], flat[k]) for k in flat)
+        p = o + flat["t"][:, None] * d[flat["pix"]]
+        assert np.array_equal(vis, caster.visibility(p, flat["normal"], light, np.array([True, True]), 1e-3))
+        assert 0 < vis.mean() < 1  # the roof shadows some of the hits
+        assert np.array_equal(worker.result(t_vis), caster.visibility(pts, up, light, np.array([True, True]), 1e-3))
+        with pytest.raises(RuntimeError, match="ray query failed.*unknown_query|ray query failed.*KeyError"):
+            worker.call("unknown_query")
+        down = np.tile([0.0, 0.0, -1.0], (3, 1))
+        assert worker.call("cast_hits", o, down, 1)["pix"].shape == (3,)  # and it goes on answering
+    finally:
+        worker.close()
+    assert not worker.alive()
+    with pytest.raises(RuntimeError, match="ended unexpectedly"):
+        worker.call("cast_hits", o, d, 1)
+
+
+def test_geometry_pass_with_the_ray_worker_and_traces_sent_ahead_gives_the_same_frames():
+    V, F = _sheet_with_occluder()
+    caster = MeshCaster(V, F)
+    texture = Student(StudentSpec(n_faces=len(F), n_vertices=len(V)), F).texture
+    here = GeometryPass(caster, 1e-3, 0.05, False, texture=texture)
+    ahead = GeometryPass(caster, 1e-3, 0.05, False, texture=texture, worker=worker_for(caster))
+    assert worker_for(caster) is ahead.worker  # one process per caster
+    ids = ["spot", "key", "fill"]
+    cam = {"width": 32, "height": 32, "fx": 40.0, "fy": 40.0, "cx": 15.5, "cy": 15.5, "distortion": [],
+           "R": [[1, 0, 0], [0, -1, 0], [0, 0, -1]], "t": [0, 0, 1.5]}
+
+    def frame(i):
+        pos = np.array([[0.1 * i, 0.0, 2.0], [0.5, 0.0, 2.0], [-0.4, 0.3, 1.5]])
+        weights = np.ones((3, 3))
+        if i >= 3:
+            weights[2] = 0.0  # the fill goes off, then comes back at another place
+        if i >= 5:
+            weights[2], pos[2] = 1.0, [-0.4, -0.3, 1.5]
+        pose = i if i not in (3, 4) else 3  # the camera holds still over frames 3-4
+        return (dict(cam, t=[0.01 * pose, 0.005 * pose, 1.5]), (pose,),
+                FrameLights(LightTable(ids=ids, pos=pos, is_point=np.ones(3, bool), intensity=np.ones((3, 3))), weights))
+
+    frames = [frame(i) for i in range(8)]
+    sent = []
+    submit = ahead.worker.submit
+    ahead.worker.submit = lambda name, *a, **k: sent.append(name) or submit(name, *a, **k)
+    for i, (c, key, lights) in enumerate(frames):
+        if i + 1 < len(frames):
+            ahead.prefetch(*frames[i + 1], key, lights)
+        a, b = here.run(c, key, lights), ahead.run(c, key, lights)
+        assert np.array_equal(a.pix, b.pix) and len(a.pix) > 300
+        assert set(a.rays) == set(b.rays) and all(torch.equal(a.rays[k], b.rays[k]) for k in a.rays)
+        assert set(a.vis) == set(b.vis) and all(torch.equal(a.vis[k], b.vis[k]) for k in a.vis)
+    assert not ahead._ahead
+    # the first pose traced when needed, the 6 other new poses ahead; the moving spot's shadow
+    # rays came with them, and the fill's at its new place (frame 5)
+    assert sent.count("cast_hits") == 1 and sent.count("trace") == 6
+    ahead.prefetch(*frames[1], frames[0][1], frames[0][2])
+    ahead.cancel()
+    assert not ahead._ahead
