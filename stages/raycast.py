@@ -134,9 +134,10 @@ class MeshCaster:
         non-empty cell's box the bounds of its triangles. A ray that misses every box misses the
         mesh; a garment fills a few of the cells, so their image is much smaller than the whole
         box's."""
-        if cells not in self._cell_boxes and not len(self.faces):
-            self._cell_boxes[cells] = np.zeros((0, 2, 3))
-        if cells not in self._cell_boxes:
+        if cells in self._cell_boxes:
+            return self._cell_boxes[cells]
+        boxes = np.zeros((0, 2, 3))
+        if len(self.faces):
             tri = self.vertices[self.faces]  # (F, 3, 3)
             span = np.maximum(self.bbox_max - self.bbox_min, 1e-12)
             cell = np.clip(((tri.mean(axis=1) - self.bbox_min) / span * cells).astype(np.int64), 0, cells - 1)
@@ -145,8 +146,9 @@ class MeshCaster:
             starts = np.r_[0, np.nonzero(np.diff(key[order]))[0] + 1]
             lo = np.minimum.reduceat(tri.min(axis=1)[order], starts, axis=0)
             hi = np.maximum.reduceat(tri.max(axis=1)[order], starts, axis=0)
-            self._cell_boxes[cells] = np.stack([lo, hi], axis=1)
-        return self._cell_boxes[cells]
+            boxes = np.stack([lo, hi], axis=1)
+        self._cell_boxes[cells] = boxes
+        return boxes
 
     @classmethod
     def from_ply(cls, path, smoothing: int = 0) -> MeshCaster:

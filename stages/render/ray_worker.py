@@ -180,7 +180,7 @@ _WORKERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def worker_for(caster) -> RayWorker:
     """The ray worker of a `MeshCaster`, started on first use and shared by every renderer of
-    that caster (one child process, started once: about a second)."""
+    that caster (one child process, started once: about two seconds)."""
     worker = _WORKERS.get(caster)
     if worker is None or not worker.alive():
         worker = _WORKERS[caster] = RayWorker(caster)

@@ -86,7 +86,7 @@ class TexelShadows:
     def __init__(self, caster: MeshCaster, texture, offset: float, nthreads: int = 0, hold_frames: int = 1,
                  visibility=None):
         self.caster, self.offset, self.nthreads, self.hold_frames = caster, offset, nthreads, hold_frames
-        self.visibility = visibility  # a ray worker's visibility query (None: `caster.visibility`)
+        self.visibility = visibility  # `caster.visibility`'s stand-in (the geometry pass's: its ray worker's)
         self.points, self.normals = texture.texel_points(caster.faces, caster.vertices, caster.vertex_normals)
         self._cache: dict = {}
         self._seen: set = set()
@@ -122,8 +122,7 @@ class GeometryPass:
         self.prepare = prepare
         self.texture = texture
         self.texel_shadows = (TexelShadows(caster, texture, shadow_offset, nthreads, texel_hold_frames,
-                                           self._visibility if worker is not None else None)
-                              if texture is not None else None)
+                                           self._visibility) if texture is not None else None)
         self.nthreads = nthreads
         self.shadow_offset = shadow_offset
         self.bbox_margin = bbox_margin

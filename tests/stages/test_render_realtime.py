@@ -307,7 +307,8 @@ def test_geometry_pass_with_the_ray_worker_and_traces_sent_ahead_gives_the_same_
             weights[2], pos[2] = 1.0, [-0.4, -0.3, 1.5]
         pose = i if i not in (3, 4) else 3  # the camera holds still over frames 3-4
         return (dict(cam, t=[0.01 * pose, 0.005 * pose, 1.5]), (pose,),
-                FrameLights(LightTable(ids=ids, pos=pos, is_point=np.ones(3, bool), intensity=np.ones((3, 3))), weights))
+                FrameLights(LightTable(ids=ids, pos=pos, is_point=np.ones(3, bool), intensity=np.ones((3, 3))),
+                            weights))
 
     frames = [frame(i) for i in range(8)]
     sent = []
