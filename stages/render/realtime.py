@@ -57,6 +57,13 @@ def _light_key(lid: str, pos: np.ndarray) -> tuple:
     return (lid, *np.round(np.asarray(pos, np.float64), 9).tolist())
 
 
+def _lights_on(frame: FrameLights) -> tuple[list, list]:
+    """The indices of the frame's lights that are on, and their keys (id and position)."""
+    lights = frame.lights
+    on = [k for k in range(len(lights.ids)) if np.any(frame.weights[k] > 0)]
+    return on, [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+
+
 @dataclass
 class Geometry:
     pose_key: tuple
@@ -133,10 +140,14 @@ class GeometryPass:
         self._vis: dict = {}
         self._ahead: dict = {}  # pose key → (light keys, ticket, centre, candidates, dirs): traces sent ahead
 
-    def _visibility(self, *args, **kwargs) -> np.ndarray:
+    def _query(self, name: str, *args, **kwargs):
+        """A `MeshCaster` ray query, in the ray worker's process when there is one."""
         if self.worker is None:
-            return self.caster.visibility(*args, **kwargs)
-        return self.worker.call("visibility", *args, **kwargs)
+            return getattr(self.caster, name)(*args, **kwargs)
+        return self.worker.call(name, *args, **kwargs)
+
+    def _visibility(self, *args, **kwargs) -> np.ndarray:
+        return self._query("visibility", *args, **kwargs)
 
     def _primary(self, cam: dict) -> tuple:
         R = np.asarray(cam["R"], np.float64)
@@ -156,11 +167,9 @@ class GeometryPass:
             return
         self.cancel(keep=now)  # a trace for any other pose will not be used
         lights = frame.lights
-        on = [k for k, lid in enumerate(lights.ids) if np.any(frame.weights[k] > 0)]
-        keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+        on, keys = _lights_on(frame)
         if self.texel_shadows is not None and lights_now is not None:
-            held = {_light_key(lights_now.lights.ids[k], lights_now.lights.pos[k])
-                    for k in range(len(lights_now.lights.ids)) if np.any(lights_now.weights[k] > 0)}
+            held = set(_lights_on(lights_now)[1])
             pick = [i for i, key in enumerate(keys) if key not in held]
         else:
             pick = list(range(len(keys)))
@@ -218,9 +227,7 @@ class GeometryPass:
                 traced = {key: v[:, col] for col, key in enumerate(traced_keys)} if v is not None else {}
             else:
                 centre, cand, dirs = self._primary(cam)
-                hits = (self.caster.cast_hits(centre[None], dirs, self.nthreads, smooth=self.mesh_normals)
-                        if self.worker is None else
-                        self.worker.call("cast_hits", centre[None], dirs, self.nthreads, smooth=self.mesh_normals))
+                hits = self._query("cast_hits", centre[None], dirs, self.nthreads, smooth=self.mesh_normals)
             d = dirs[hits["pix"]]
             if cand is not None:
                 hits["pix"] = cand[hits["pix"]]
@@ -246,8 +253,7 @@ class GeometryPass:
         vis = {}
         lights = frame.lights
         todo = []
-        on = [k for k, lid in enumerate(lights.ids) if np.any(frame.weights[k] > 0)]
-        keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+        on, keys = _lights_on(frame)
         texel = {}
         if self.texel_shadows is not None and len(hits["pix"]):
             need = {key for key in keys if key not in self._vis}
@@ -369,8 +375,7 @@ class NeuralPass:
             n = state.rays["t_hit"].shape[0]
             sl = state.refine_slice
             lights, weights = frame.lights, frame.weights
-            on = [k for k in range(len(lights.ids)) if np.any(weights[k] > 0)]
-            keys = [_light_key(lights.ids[k], lights.pos[k]) for k in on]
+            on, keys = _lights_on(frame)
             todo = [i for i, key in enumerate(keys) if key not in state.responses]
             if n:
                 lt = lights.torch(dev)
