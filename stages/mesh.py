@@ -13,7 +13,8 @@ Without garment masks (ingest found a lit background) the sparse points' box, gr
 stands in for the hull: each ray searches all its depth inside the box, and there is no hull fill.
 A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
 that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
-in where the second leaves pixels unseen; where the result still leaves garment pixels unseen,
+in where the second leaves pixels unseen or lets a ray through a hole in its front to the inside
+of the far wall, beyond the search window; where the result still leaves garment pixels unseen,
 the hull's walls stand in (behind a cap, for dark pixels, the hull's far wall: the inside of a
 collar seen from above).
 
@@ -124,7 +125,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "11"
+    version = "12"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 

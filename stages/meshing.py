@@ -246,7 +246,8 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
         say("refined fusion is empty; the first mesh stays")
         return None
     second = MeshCaster(V2, F2)
-    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device)[0] for v, p in zip(views, priors)]
+    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device, behind=behind)[0]
+             for v, p in zip(views, priors)]
     n_fill = sum(int((f > 0).sum()) for f in fills)
     if n_fill:
         say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface; "
@@ -257,7 +258,7 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
         # What the fused mesh still leaves unseen: the hull's walls, and the first mesh on dark pixels.
         third = MeshCaster(V2, F2)
         more = [unseen_fill(v, p, third, hull, cfg.dark_rel * garment_level(v), device,
-                            garment=undilated_mask(v, cfg.mask_dilate_px * cfg.refine_scale))[0]
+                            garment=undilated_mask(v, cfg.mask_dilate_px * cfg.refine_scale), behind=behind)[0]
                 for v, p in zip(views, priors)]
         n_wall = sum(int(((m > 0) & (f == 0)).sum()) for m, f in zip(more, fills))
         if n_wall:
@@ -285,7 +286,8 @@ def undilated_mask(view, dilate_px: float) -> np.ndarray:
 
 
 def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_level: float, device,
-                band_px: int = 9, garment: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+                band_px: int = 9, garment: np.ndarray | None = None,
+                behind: float | None = None) -> tuple[np.ndarray, int]:
     """Depths (0 elsewhere) for `view`'s garment pixels the mesh `fused` (a `raycast.MeshCaster`)
     misses, and how many came from the hull's walls. Without a `hull`: the `prior` depth (the first
     mesh) where it has one, except on dark pixels (`view.image[..., 0]` below `dark_level`). With
@@ -294,13 +296,19 @@ def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_leve
     there is wrong (normals 30° off) and the cap is a lid over the opening; the other pixels take
     the prior, dark or not, and where it misses too the side wall. The hull is traced only over
     the missed pixels and a `band_px` band around them (where its lead over the mesh is measured).
-    Only `garment` pixels are filled (default: `view.mask`)."""
-    miss = mvs.mesh_depth(view, fused) == 0
+    Only `garment` pixels are filled (default: `view.mask`). With `behind`, a pixel that is not
+    dark and whose ray meets the back of a face more than `behind` beyond the prior (the
+    refinement searched no deeper) counts as missed too: it looks through a hole in the front at
+    the inside of the garment's far wall."""
+    depth, back = mvs.mesh_depth(view, fused, with_side=True)
+    dark = view.image[..., 0] < dark_level
+    miss = depth == 0
+    if behind is not None:
+        miss |= ~dark & back & (prior > 0) & (depth > prior + behind)
     if view.mask is not None:
         miss &= view.mask
     if garment is not None:
         miss &= garment
-    dark = view.image[..., 0] < dark_level
     fill = np.where(miss & (prior > 0), prior, 0).astype(np.float32)
     if hull is None:
         fill[dark] = 0

@@ -480,17 +480,20 @@ def fuse_tsdf(views: list[View], depths: list[np.ndarray], voxel: float, trunc: 
             np.asarray(mesh.vertex_colors, np.float64))
 
 
-def mesh_depth(view: View, caster) -> np.ndarray:
+def mesh_depth(view: View, caster, with_side: bool = False):
     """Camera-z depth of a mesh (`caster`, a `raycast.MeshCaster`) at every pixel of `view`
-    (inside its mask, when it has one); 0 where the ray misses."""
+    (inside its mask, when it has one); 0 where the ray misses. With `with_side`, also the side of
+    the face each ray meets (`MeshCaster.side`: 1 where it sees the back of the face, 0 elsewhere)."""
     rays = _pixel_rays(view, "cpu").numpy()
     dirs = (view.R.T @ rays).T  # world, camera z = 1
     norm = np.linalg.norm(dirs, axis=1)
     hit = caster.cast(view.center[None], dirs / norm[:, None])
     z = np.where(hit["hit"], hit["t"] / norm, 0.0).reshape(view.height, view.width).astype(np.float32)
+    side = hit["side"].reshape(view.height, view.width).astype(bool)
     if view.mask is not None:
         z[~view.mask] = 0
-    return z
+        side &= view.mask
+    return (z, side) if with_side else z
 
 
 def hull_wall_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5,

@@ -486,6 +486,47 @@ def test_unseen_fill_takes_the_prior_the_far_wall_behind_a_dark_cap_and_nothing_
     assert (fill[upper] == 0).all() and np.allclose(fill[lower], near[lower], atol=1e-4) and walls >= lower.sum()
 
 
+def test_unseen_fill_takes_the_prior_where_the_mesh_is_seen_through_a_hole_in_its_front():
+    from stages import meshing
+
+    # The front of a garment (y = 0, its faces towards the camera) with a square hole, its back
+    # 0.3 m behind (y = 0.3, its faces outwards: away from the camera), seen from 2 m in front;
+    # the first mesh (prior) is the whole front. Through the hole the rays meet the back of the
+    # far wall's faces, 0.3 m beyond the prior: a bright pixel there takes the prior, a dark one
+    # nothing (the inside of a collar is dark and deep by right); every other pixel stays as it is.
+    R, t = look_at([0.0, -2.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
+    view = pinhole(R, t)
+    front = _plane_depth(view, [0.0, 1.0, 0.0], 0.0)
+    view.mask = front > 0
+    view.image = np.ones((H, W, 1), np.float32)
+    parts = [_quad(-5.0, -0.1, -5.0, 5.0), _quad(0.1, 5.0, -5.0, 5.0), _quad(-0.1, 0.1, -5.0, 0.4),
+             _quad(-0.1, 0.1, 0.6, 5.0)]
+    V = np.concatenate([p[0] for p in parts])
+    Fc = np.concatenate([p[1] + 4 * i for i, p in enumerate(parts)])
+    wall_v, wall_f = _quad(-5.0, 5.0, -5.0, 5.0, y=0.3)
+    holed = MeshCaster(np.concatenate([V, wall_v]), np.concatenate([Fc, wall_f[:, ::-1] + len(V)]))
+    depth = mvs.mesh_depth(view, holed)
+    through = view.mask & (depth > front + 0.2)
+    assert through.sum() > 40
+    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
+                                  behind=0.05)
+    assert np.allclose(fill[through], front[through])
+    assert (fill[view.mask & ~through] == 0).all()
+    # Without `behind` the back counts as seen: nothing is filled. Nor is it where the far
+    # surface faces the camera (the front of some other cloth, not the inside of this garment).
+    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"))
+    assert (fill == 0).all()
+    facing = MeshCaster(np.concatenate([V, wall_v]), np.concatenate([Fc, wall_f + len(V)]))
+    fill, _ = meshing.unseen_fill(view, front, facing, None, dark_level=0.1, device=torch.device("cpu"),
+                                  behind=0.05)
+    assert (fill == 0).all()
+    # A dark hole takes nothing.
+    view.image[:] = 0.01
+    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
+                                  behind=0.05)
+    assert (fill == 0).all()
+
+
 # -- the refinement sweep's pieces --------------------------------------------------------------
 
 
