@@ -246,7 +246,8 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
         say("refined fusion is empty; the first mesh stays")
         return None
     second = MeshCaster(V2, F2)
-    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device, behind=behind)[0]
+    holes = behind if cfg.refine_hole_fill else None
+    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device, behind=holes)[0]
              for v, p in zip(views, priors)]
     n_fill = sum(int((f > 0).sum()) for f in fills)
     if n_fill:
@@ -258,7 +259,7 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
         # What the fused mesh still leaves unseen: the hull's walls, and the first mesh on dark pixels.
         third = MeshCaster(V2, F2)
         more = [unseen_fill(v, p, third, hull, cfg.dark_rel * garment_level(v), device,
-                            garment=undilated_mask(v, cfg.mask_dilate_px * cfg.refine_scale), behind=behind)[0]
+                            garment=undilated_mask(v, cfg.mask_dilate_px * cfg.refine_scale), behind=holes)[0]
                 for v, p in zip(views, priors)]
         n_wall = sum(int(((m > 0) & (f == 0)).sum()) for m, f in zip(more, fills))
         if n_wall:
