@@ -14,9 +14,9 @@ stands in for the hull: each ray searches all its depth inside the box, and ther
 A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
 that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
 in where the second leaves pixels unseen (with `refine_hole_fill`, also where it lets a ray
-through a hole in its front to the inside of the far wall, beyond the search window); where the result still leaves garment pixels unseen,
-the hull's walls stand in (behind a cap, for dark pixels, the hull's far wall: the inside of a
-collar seen from above).
+through a hole in its front to the inside of the far wall, beyond the search window); where the
+result still leaves garment pixels unseen, the hull's walls stand in (behind a cap, for dark
+pixels, the hull's far wall: the inside of a collar seen from above).
 
 Outputs: `mesh.ply` (cleaned, decimated to `target_faces`, in the sfm frame: metric when sfm
 used the manifest's stage frame), `mesh_preview.ply` (`preview_faces`), `depth/CAM.npy`
