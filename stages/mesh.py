@@ -14,7 +14,7 @@ stands in for the hull: each ray searches all its depth inside the box, and ther
 A second sweep at `refine_scale` (full resolution by default) searches a narrow range around
 that first mesh, and what it confirms is fused again at a finer voxel, the first mesh standing
 in where the second leaves pixels unseen (with `refine_hole_fill`, also where it lets a ray
-through a hole in its front to the inside of the far wall, beyond the search window); where the
+through a hole in a side wall to the inside of the far wall, beyond the search window); where the
 result still leaves garment pixels unseen, the hull's walls stand in (behind a cap, for dark
 pixels, the hull's far wall: the inside of a collar seen from above).
 
@@ -71,7 +71,7 @@ class MeshConfig:
     """Depth ahead x diagonal"""
     refine_behind_rel: float = option(0.0135)
     """Depth behind x diagonal"""
-    refine_hole_fill: bool = option(False)
+    refine_hole_fill: bool = option(True)
     """Fill holes in the front"""
     refine_smooth_px: float = option(5.0)
     """Prior smoothing, px; 0 off"""
@@ -127,7 +127,7 @@ class MeshConfig:
 
 class Mesh(Stage):
     name = "mesh"
-    version = "11"
+    version = "12"
     upstream = ("ingest", "sfm")
     config_class = MeshConfig
 

@@ -247,11 +247,14 @@ def refine_mesh(ingest_dir, index: dict, cameras: dict, ids: list[str], patterns
         return None
     second = MeshCaster(V2, F2)
     holes = behind if cfg.refine_hole_fill else None
-    fills = [unseen_fill(v, p, second, None, cfg.dark_rel * garment_level(v), device, behind=holes)[0]
-             for v, p in zip(views, priors)]
+    firsts = [unseen_fill(v, p, second, hull, cfg.dark_rel * garment_level(v), device, behind=holes, walls=False)
+              for v, p in zip(views, priors)]
+    fills = [f[0] for f in firsts]
     n_fill = sum(int((f > 0).sum()) for f in fills)
     if n_fill:
-        say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface; "
+        n_holes = sum(f[2] for f in firsts)
+        through = f" ({n_holes / max(masked, 1):.2%} through a hole in its front)" if holes is not None else ""
+        say(f"refined fusion: {n_fill / max(masked, 1):.1%} of garment pixels saw no refined surface{through}; "
             "the first mesh stands in there")
         V2, F2, C2, n_fused = fuse([np.where(f > 0, f, d).astype(np.float32) for f, d in zip(fills, refined)])
     n_wall = 0
@@ -288,35 +291,59 @@ def undilated_mask(view, dilate_px: float) -> np.ndarray:
 
 def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_level: float, device,
                 band_px: int = 9, garment: np.ndarray | None = None,
-                behind: float | None = None) -> tuple[np.ndarray, int]:
+                behind: float | None = None, walls: bool = True) -> tuple[np.ndarray, int, int]:
     """Depths (0 elsewhere) for `view`'s garment pixels the mesh `fused` (a `raycast.MeshCaster`)
-    misses, and how many came from the hull's walls. Without a `hull`: the `prior` depth (the first
+    misses, how many came from the hull's walls and how many missed pixels see through a hole
+    (below). Without a `hull`: the `prior` depth (the first
     mesh) where it has one, except on dark pixels (`view.image[..., 0]` below `dark_level`). With
     it: dark pixels whose ray enters the hull through a cap take the hull's far wall
     (`mvs.hull_wall_fill`): the inside of a collar seen from above is that dark, the first mesh fused
     there is wrong (normals 30° off) and the cap is a lid over the opening; the other pixels take
     the prior, dark or not, and where it misses too the side wall. The hull is traced only over
     the missed pixels and a `band_px` band around them (where its lead over the mesh is measured).
-    Only `garment` pixels are filled (default: `view.mask`). With `behind`, a pixel that is not
-    dark and whose ray meets the back of a face more than `behind` beyond the prior (the
-    refinement searched no deeper) counts as missed too: it looks through a hole in the front at
-    the inside of the garment's far wall."""
+    Only `garment` pixels are filled (default: `view.mask`).
+
+    With `behind`, a pixel that is not dark and whose ray meets the back of a face more than
+    `behind` beyond the prior (the refinement searched no deeper) counts as missed too: it looks
+    through a hole in the front at the inside of the garment's far wall. With a `hull`, only in a
+    region of such pixels most of whose rays enter the hull through a side wall
+    (`mvs.hull_side_walls`): through a cap they may see the lit inside of a collar past the
+    opening, which is cloth. `walls` False: the hull only tells those entries apart and stands in
+    nowhere (the pixels take the prior, or nothing where dark, as without a hull)."""
+    import cv2
+
     depth, back = mvs.mesh_depth(view, fused, with_side=True)
     dark = view.image[..., 0] < dark_level
     miss = depth == 0
-    if behind is not None:
-        miss |= ~dark & back & (prior > 0) & (depth > prior + behind)
-    if view.mask is not None:
-        miss &= view.mask
+    inside = view.mask if view.mask is not None else np.ones_like(miss)
     if garment is not None:
-        miss &= garment
+        inside = inside & garment
+    hole = np.zeros_like(miss)
+    if behind is not None:
+        hole = inside & ~dark & back & (prior > 0) & (depth > prior + behind)
+        if hull is not None and hole.any():
+            # Two pixels around each: the hull's normal there needs its four neighbours.
+            grown = cv2.dilate(hole.astype(np.uint8), np.ones((5, 5), np.uint8))
+            band = (grown > 0) & inside
+            near, _ = mvs.hull_depth_bounds(replace(view, mask=band), hull, device=device, step_voxels=0.25)
+            side = mvs.hull_side_walls(replace(view, mask=band), near)[0]
+            # Judged region by region (pixels a few apart are one region): an opening seen
+            # through a cap has a rim of side-wall entries, a hole in a wall some odd normals.
+            count, labels = cv2.connectedComponents(grown, connectivity=8)
+            labels = np.where(hole, labels, 0).reshape(-1)
+            walled = np.bincount(labels, weights=side.reshape(-1), minlength=count)
+            kept = walled > 0.5 * np.bincount(labels, minlength=count)
+            kept[0] = False
+            hole = kept[labels].reshape(hole.shape)
+        miss |= hole
+    miss &= inside
     fill = np.where(miss & (prior > 0), prior, 0).astype(np.float32)
-    if hull is None:
+    n_holes = int((hole & (fill > 0)).sum())
+    if hull is None or not walls:
         fill[dark] = 0
-        return fill, 0
+        return fill, 0, n_holes
     if not miss.any():
-        return fill, 0
-    import cv2
+        return fill, 0, n_holes
 
     k = 2 * band_px + 1
     band = cv2.dilate(miss.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
@@ -328,9 +355,9 @@ def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_leve
     side, cap = mvs.hull_wall_fill(traced, near, fused, hull_far=far)
     lid = miss & dark & (cap > 0)
     fill = np.where(lid, cap, fill)
-    walls = lid | (miss & (fill == 0) & (side > 0))
+    from_walls = lid | (miss & (fill == 0) & (side > 0))
     fill = np.where(miss & (fill == 0) & (side > 0), side, fill).astype(np.float32)
-    return fill, int(walls.sum())
+    return fill, int(from_walls.sum()), n_holes
 
 
 def to_original_grid(depth: np.ndarray, view, orig: dict) -> np.ndarray:

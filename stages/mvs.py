@@ -13,6 +13,7 @@ The pieces, in the order the stage uses them:
 - `consistency_filter`: keep depths that agree with neighbouring views' depth maps;
 - `fuse_tsdf`: integrate the filtered depth maps into an open3d TSDF and extract a mesh;
 - `clean_mesh`, `decimate`: pymeshlab clean-up and quadric decimation;
+- `hull_side_walls`: which pixels enter the hull through a side wall (not a cap);
 - `hull_wall_fill`: the hull's walls where the fused mesh leaves garment pixels unseen;
 - `sample_surface`, `surface_distances`: point sampling and Chamfer / F-score for evaluation.
 
@@ -496,6 +497,34 @@ def mesh_depth(view: View, caster, with_side: bool = False):
     return (z, side) if with_side else z
 
 
+def hull_side_walls(view: View, hull_near: np.ndarray, max_up: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the view's pixels (inside its mask, when it has one) enter the hull (depth map
+    `hull_near`, 0 where the ray misses) through a side wall: the hull's normal there, from the
+    cross product of the back-projected neighbours, has a component along the world's up (+z)
+    axis under `max_up` in magnitude. Returns that map and the map of pixels with a normal (a
+    pixel whose four neighbours all enter the hull; not the image's border)."""
+    h, w = view.height, view.width
+    ok = hull_near > 0
+    if view.mask is not None:
+        ok &= view.mask
+    valid = ok.copy()
+    valid[:, 1:-1] &= ok[:, 2:] & ok[:, :-2]
+    valid[1:-1] &= ok[2:] & ok[:-2]
+    valid[:, [0, -1]] = False
+    valid[[0, -1]] = False
+    if not valid.any():
+        return valid.copy(), valid
+    dirs = (view.R.T @ _pixel_rays(view, "cpu").numpy()).T.reshape(h, w, 3)  # world, camera z = 1
+    pts = view.center + hull_near[..., None] * dirs
+    du = np.zeros_like(pts)
+    dv = np.zeros_like(pts)
+    du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
+    dv[1:-1] = pts[2:] - pts[:-2]
+    n = np.cross(du, dv)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return valid & (np.abs(n[..., 2]) < max_up), valid
+
+
 def hull_wall_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5,
                    hull_far: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depths (camera z; 0 elsewhere) from the visual hull for the view's garment pixels whose ray
@@ -519,28 +548,12 @@ def hull_wall_fill(view: View, hull_near: np.ndarray, fused, max_up: float = 0.5
     forward, by the median lead of the view's side-wall pixels that do see the fused surface
     (none when fewer than 20 do)."""
     h, w = view.height, view.width
-    ok = hull_near > 0
-    if view.mask is not None:
-        ok &= view.mask
     side_out = np.zeros((h, w), np.float32)
     cap_out = np.zeros((h, w), np.float32)
-    if not ok.any():
+    side, valid = hull_side_walls(view, hull_near, max_up)
+    if not valid.any():
         return side_out, cap_out
     dirs = (view.R.T @ _pixel_rays(view, "cpu").numpy()).T.reshape(h, w, 3)  # world, camera z = 1
-    # Hull normals from its depth map: cross product of the back-projected neighbours.
-    pts = view.center + hull_near[..., None] * dirs
-    du = np.zeros_like(pts)
-    dv = np.zeros_like(pts)
-    du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-    dv[1:-1] = pts[2:] - pts[:-2]
-    valid = ok.copy()
-    valid[:, 1:-1] &= ok[:, 2:] & ok[:, :-2]
-    valid[1:-1] &= ok[2:] & ok[:-2]
-    valid[:, [0, -1]] = False
-    valid[[0, -1]] = False
-    n = np.cross(du, dv)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    side = valid & (np.abs(n[..., 2]) < max_up)
     cap = valid & ~side & (hull_far > hull_near) if hull_far is not None else np.zeros_like(side)
     use = side | cap
     if not use.any():

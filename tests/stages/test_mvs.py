@@ -452,7 +452,7 @@ def test_unseen_fill_takes_the_prior_the_far_wall_behind_a_dark_cap_and_nothing_
     view.image[:, : W // 2] = 0.01  # the left half dark
     prior = np.where(view.mask, 2.0, 0.0).astype(np.float32)
     away = MeshCaster(*_quad(-1.0, 1.0, 10.0, 11.0, y=50.0))
-    fill, walls = meshing.unseen_fill(view, prior, away, hull, dark_level=0.1, device=torch.device("cpu"))
+    fill, walls, _ = meshing.unseen_fill(view, prior, away, hull, dark_level=0.1, device=torch.device("cpu"))
     dirs, c = rays(view)
     on_cap = view.mask & (c[2] + near * dirs[..., 2] > 1.0 - 1.5 * hull.voxel)  # enters through the top
     inner = np.zeros((H, W), bool)
@@ -466,7 +466,7 @@ def test_unseen_fill_takes_the_prior_the_far_wall_behind_a_dark_cap_and_nothing_
     assert (fill[bright] == 2.0).all()  # bright: the first mesh, cap or not
     assert walls == int((view.mask & (fill != 2.0) & (fill > 0)).sum())
     # Without a hull nothing tells a lid from cloth: the dark pixels take nothing, the bright the prior.
-    fill, walls = meshing.unseen_fill(view, prior, away, None, dark_level=0.1, device=torch.device("cpu"))
+    fill, walls, _ = meshing.unseen_fill(view, prior, away, None, dark_level=0.1, device=torch.device("cpu"))
     assert walls == 0 and (fill[view.mask & (view.image[..., 0] < 0.1)] == 0).all() and (fill[bright] == 2.0).all()
     # Where the mesh is seen nothing is added; where the prior misses too, a side wall stands in.
     R, t = look_at([0.0, -3.0, 0.5], [0.0, 0.0, 0.5], up=(0.0, 0.0, 1.0))
@@ -475,7 +475,7 @@ def test_unseen_fill_takes_the_prior_the_far_wall_behind_a_dark_cap_and_nothing_
     side.mask = near > 0
     side.image = np.ones((H, W, 1), np.float32)
     front = MeshCaster(*_quad(-0.6, 0.6, 0.5, 1.2, y=-0.5))  # the cloth on the hull's front face, upper half
-    fill, walls = meshing.unseen_fill(side, np.zeros((H, W), np.float32), front, hull, 0.1, torch.device("cpu"))
+    fill, walls, _ = meshing.unseen_fill(side, np.zeros((H, W), np.float32), front, hull, 0.1, torch.device("cpu"))
     dirs, c = rays(side)
     z_world = c[2] + near * dirs[..., 2]
     import cv2
@@ -508,23 +508,53 @@ def test_unseen_fill_takes_the_prior_where_the_mesh_is_seen_through_a_hole_in_it
     depth = mvs.mesh_depth(view, holed)
     through = view.mask & (depth > front + 0.2)
     assert through.sum() > 40
-    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
-                                  behind=0.05)
-    assert np.allclose(fill[through], front[through])
+    fill, _, n_holes = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
+                                           behind=0.05)
+    assert np.allclose(fill[through], front[through]) and n_holes == through.sum()
     assert (fill[view.mask & ~through] == 0).all()
     # Without `behind` the back counts as seen: nothing is filled. Nor is it where the far
     # surface faces the camera (the front of some other cloth, not the inside of this garment).
-    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"))
+    fill, _, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"))
     assert (fill == 0).all()
     facing = MeshCaster(np.concatenate([V, wall_v]), np.concatenate([Fc, wall_f + len(V)]))
-    fill, _ = meshing.unseen_fill(view, front, facing, None, dark_level=0.1, device=torch.device("cpu"),
-                                  behind=0.05)
+    fill, _, _ = meshing.unseen_fill(view, front, facing, None, dark_level=0.1, device=torch.device("cpu"),
+                                     behind=0.05)
     assert (fill == 0).all()
     # A dark hole takes nothing.
     view.image[:] = 0.01
-    fill, _ = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
-                                  behind=0.05)
-    assert (fill == 0).all()
+    fill, _, n_holes = meshing.unseen_fill(view, front, holed, None, dark_level=0.1, device=torch.device("cpu"),
+                                           behind=0.05)
+    assert (fill == 0).all() and n_holes == 0
+    # With the visual hull (a slab 2 cm in front of the front to 2 cm behind the far wall) the
+    # rays through the hole enter it through a side wall: still a hole. `walls` False: the hull
+    # only tells that, and fills nothing else (the slab's side wall would stand in elsewhere).
+    view.image[:] = 1.0
+    hull = mvs.Hull(occupancy=np.ones((100, 17, 100), bool), lo=np.array([-1.0, -0.02, -1.0]), voxel=0.02)
+    fill, walls, _ = meshing.unseen_fill(view, front, holed, hull, dark_level=0.1, device=torch.device("cpu"),
+                                         behind=0.05, walls=False)
+    assert walls == 0 and np.allclose(fill[through], front[through])  # the rim too: judged as one region
+    assert (fill[view.mask & ~through] == 0).all()
+    # Seen from above through the opening of a collar (the front ends 10 cm under the hull's top
+    # cap), the same far wall's inside is lit cloth: its rays enter the hull through the cap, so
+    # with the hull nothing is taken for a hole, without it the lid (the prior) would stand in.
+    R, t = look_at([0.0, -2.0, 3.0], [0.0, 0.15, 0.8], up=(0.0, 0.0, 1.0))
+    above = pinhole(R, t)
+    lid = _plane_depth(above, [0.0, 0.0, 1.0], 1.0)
+    front_v, front_f = _quad(-5.0, 5.0, -5.0, 0.9)
+    collar = MeshCaster(np.concatenate([front_v, wall_v]), np.concatenate([front_f, wall_f[:, ::-1] + 4]))
+    depth = mvs.mesh_depth(above, collar)
+    dirs, c = rays(above)
+    entry = c + lid[..., None] * dirs
+    over = (depth > lid + 0.05) & (entry[..., 1] > 0.02) & (entry[..., 1] < 0.28)  # through the cap, onto the wall
+    above.mask = over | (depth > 0)
+    above.image = np.ones((H, W, 1), np.float32)
+    assert over.sum() > 200
+    prior = np.where(above.mask, lid, 0).astype(np.float32)
+    fill, _, _ = meshing.unseen_fill(above, prior, collar, None, 0.1, torch.device("cpu"), behind=0.05)
+    assert (fill[over] > 0).mean() > 0.99
+    fill, _, n_holes = meshing.unseen_fill(above, prior, collar, hull, 0.1, torch.device("cpu"), behind=0.05,
+                                           walls=False)
+    assert (fill == 0).all() and n_holes == 0  # the side wall's rim above the cloth's edge as well
 
 
 # -- the refinement sweep's pieces --------------------------------------------------------------
