@@ -324,9 +324,9 @@ def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_leve
         if hull is not None and hole.any():
             # Two pixels around each: the hull's normal there needs its four neighbours.
             grown = cv2.dilate(hole.astype(np.uint8), np.ones((5, 5), np.uint8))
-            band = (grown > 0) & inside
-            near, _ = mvs.hull_depth_bounds(replace(view, mask=band), hull, device=device, step_voxels=0.25)
-            side = mvs.hull_side_walls(replace(view, mask=band), near)[0]
+            traced = replace(view, mask=(grown > 0) & inside)
+            near, _ = mvs.hull_depth_bounds(traced, hull, device=device, step_voxels=0.25)
+            side = mvs.hull_side_walls(traced, near)[0]
             # Judged region by region (pixels a few apart are one region): an opening seen
             # through a cap has a rim of side-wall entries, a hole in a wall some odd normals.
             count, labels = cv2.connectedComponents(grown, connectivity=8)
