@@ -294,13 +294,13 @@ def unseen_fill(view, prior: np.ndarray, fused, hull: mvs.Hull | None, dark_leve
                 behind: float | None = None, walls: bool = True) -> tuple[np.ndarray, int, int]:
     """Depths (0 elsewhere) for `view`'s garment pixels the mesh `fused` (a `raycast.MeshCaster`)
     misses, how many came from the hull's walls and how many missed pixels see through a hole
-    (below). Without a `hull`: the `prior` depth (the first
-    mesh) where it has one, except on dark pixels (`view.image[..., 0]` below `dark_level`). With
-    it: dark pixels whose ray enters the hull through a cap take the hull's far wall
-    (`mvs.hull_wall_fill`): the inside of a collar seen from above is that dark, the first mesh fused
-    there is wrong (normals 30° off) and the cap is a lid over the opening; the other pixels take
-    the prior, dark or not, and where it misses too the side wall. The hull is traced only over
-    the missed pixels and a `band_px` band around them (where its lead over the mesh is measured).
+    (below). Without a `hull`: the `prior` depth (the first mesh) where it has one, except on dark
+    pixels (`view.image[..., 0]` below `dark_level`). With it: dark pixels whose ray enters the
+    hull through a cap take the hull's far wall (`mvs.hull_wall_fill`): the inside of a collar
+    seen from above is that dark, the first mesh fused there is wrong (normals 30° off) and the
+    cap is a lid over the opening; the other pixels take the prior, dark or not, and where it
+    misses too the side wall. The hull is traced only over the missed pixels and a `band_px` band
+    around them (where its lead over the mesh is measured).
     Only `garment` pixels are filled (default: `view.mask`).
 
     With `behind`, a pixel that is not dark and whose ray meets the back of a face more than
