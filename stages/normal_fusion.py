@@ -31,6 +31,11 @@ MIRROR_RATIO = 50.0
 """A lobe fit whose specular weight is this many times its diffuse albedo is mirror-like (sequins,
 metal threads): there, the multi-view matching behind the mesh fails and its shadow rays are
 not trusted."""
+GLINT_PEAK = 10.0
+"""That every-light fit is kept only where the pixel's brightest observation is at least this many
+times `dark_level`: a glint stands out of the noise, while a pixel the mesh rightly shadows from
+most lights (the inside of a neck opening) is dim under all of them, and a lobe fitted to noise
+there would overrule a sound mesh normal."""
 
 
 def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:
@@ -261,8 +266,8 @@ def fit_lobes(obs, l, irr, valid, view, mesh_n, on_mesh, normal, conf, albedo, u
     """Replace robust PS's normal, confidence and albedo by the specular and sheen fit
     (`specular_ps.ps_specular`) on the `lobe_candidates` pixels, searched around the mesh normal
     (robust PS's where the mesh is missed); pixels the shadow rays leave with too few lights are
-    fitted with every light and keep that fit where it is mirror-like (`MIRROR_RATIO`). Returns
-    (normal, confidence, albedo, fitted mask)."""
+    fitted with every light and keep that fit where it is mirror-like (`MIRROR_RATIO`) and bright
+    enough to show a glint (`GLINT_PEAK`). Returns (normal, confidence, albedo, fitted mask)."""
     pick = np.flatnonzero(lobe_candidates(obs, l, irr, valid, normal, albedo, conf, used, cfg))
     fitted = np.zeros(len(obs), bool)
     if len(pick) == 0:
@@ -273,14 +278,16 @@ def fit_lobes(obs, l, irr, valid, view, mesh_n, on_mesh, normal, conf, albedo, u
     fit = specular_ps.ps_specular(obs[pick], l[pick], irr[pick], valid[pick], view=view[pick], prior=prior,
                                   fallback=normal[pick], **kw)
     # Where the mesh's shadow rays leave too few lights for the fit, fit with every light, and keep
-    # that fit where it is mirror-like: glinting sequins defeat the multi-view matching, so there
-    # the mesh (and the shadows it casts) is what is wrong, not the lights that visibly reach them.
+    # that fit where it is mirror-like and bright: glinting sequins defeat the multi-view matching,
+    # so there the mesh (and the shadows it casts) is what is wrong, not the lights that visibly
+    # reach them.
     again = np.flatnonzero((fit.confidence == 0) & ~valid[pick].all(axis=1))
     if len(again):
         sub = pick[again]
         refit = specular_ps.ps_specular(obs[sub], l[sub], irr[sub], None, view=view[sub], prior=prior[again],
                                         fallback=normal[sub], **kw)
         mirror = refit.specular.mean(axis=1) >= MIRROR_RATIO * refit.albedo.mean(axis=1)
+        mirror &= obs[sub].max(axis=(1, 2)) >= GLINT_PEAK * cfg.dark_level
         keep = again[mirror]
         for name in ("normal", "confidence", "albedo"):
             getattr(fit, name)[keep] = getattr(refit, name)[mirror]

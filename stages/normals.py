@@ -105,7 +105,7 @@ class NormalsConfig:
 
 class Normals(Stage):
     name = "normals"
-    version = "5"
+    version = "6"
     upstream = ("ingest", "sfm", "mesh")
     optional_upstream = ("mesh",)
     config_class = NormalsConfig

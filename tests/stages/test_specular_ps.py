@@ -186,3 +186,49 @@ def test_seven_lights_fit_without_the_sheen_lobe():
     assert fit.used[0] == 7 and fit.confidence[0] > 0
     assert ps.angular_error_deg(fit.normal[0], normal) < 2.0
     assert (fit.sheen == 0).all()
+
+
+def _lobe_inputs(s_rows, valid, view, mesh_n):
+    """fit_lobes' arguments for pixels of irradiance-normalised observations `s_rows` (N, K) under
+    the `_dome` lights, robust PS having abstained (confidence 0, the mesh normal as its normal)."""
+    lights = _dome()
+    n, k = s_rows.shape
+    obs = np.repeat(s_rows[:, :, None], 3, axis=2)
+    l = np.broadcast_to(lights, (n, k, 3)).copy()
+    return (obs, l, np.ones((n, k, 3)), valid, np.broadcast_to(view, (n, 3)).copy(), mesh_n, np.ones(n, bool),
+            mesh_n.copy(), np.zeros(n), np.zeros((n, 3)), valid.sum(axis=1))
+
+
+def test_every_light_refit_needs_a_glint_above_the_noise():
+    """Where the mesh's shadow rays leave a pixel too few lights, the lobe fit is redone with every
+    light and kept if mirror-like (sequins, whose mesh and so its shadows are wrong). A sequin
+    glinting under a light the mesh calls shadowed keeps that fit. A pixel that the mesh rightly
+    shadows from most lights keeps the mesh normal: its observations are those of a pixel inside
+    the neck opening of `pipeline sample --seed 6` (irradiance-normalised, rounded), 0.0049 at the
+    brightest (2.5 dark levels), where a lobe fitted to the noise lands 30° off."""
+    from stages import normal_fusion as nf
+    from stages.normals import NormalsConfig
+    cfg = NormalsConfig()
+    lights = _dome()
+    k = len(lights)
+    view = ps.normalize(np.array([0.1, -0.05, 1.0]))
+    facet = _tilt(12.0, 30.0)
+    sequin = _render(facet, view, lights, rho=0.002, sigma=0.3, alpha=0.05)  # its glint 0.67, unclipped
+    neck = np.array([0.0, 0.0001, 0.0041, 0.0001, 0.0015, 0.0027, 0.0, 0.0049, 0.0, 0.0001, 0.0, 0.0, 0.0, 0.0,
+                     0.0, 0.0001])
+    mesh_n = np.array([[0.0, 0.0, 1.0], _tilt(15.0, 250.0)])
+    valid = np.zeros((2, k), bool)
+    valid[0, np.argsort(-sequin)[-3:]] = True  # the sequin's mesh shadows hide its glint
+    valid[1, [0, 2, 4, 5, 7]] = True
+    args = _lobe_inputs(np.stack([sequin, neck]), valid, view, mesh_n)
+    normal, conf, _, fitted = nf.fit_lobes(*args, cfg)
+    assert fitted[0] and ps.angular_error_deg(normal[0], facet) < 2.0 and conf[0] > 0
+    assert not fitted[1] and ps.angular_error_deg(normal[1], mesh_n[1]) < 1e-9 and conf[1] == 0
+    # Without the brightness test the dim pixel takes the lobe.
+    old = nf.GLINT_PEAK
+    try:
+        nf.GLINT_PEAK = 0.0
+        normal0, _, _, fitted0 = nf.fit_lobes(*args, cfg)
+    finally:
+        nf.GLINT_PEAK = old
+    assert fitted0[1] and ps.angular_error_deg(normal0[1], mesh_n[1]) > 20.0
