@@ -277,17 +277,17 @@ def fit_lobes(obs, l, irr, valid, view, mesh_n, on_mesh, normal, conf, albedo, u
           "ref_std_deg": cfg.specular_ref_std_deg, "min_lights": cfg.min_lights, "threads": threads}
     fit = specular_ps.ps_specular(obs[pick], l[pick], irr[pick], valid[pick], view=view[pick], prior=prior,
                                   fallback=normal[pick], **kw)
-    # Where the mesh's shadow rays leave too few lights for the fit, fit with every light, and keep
-    # that fit where it is mirror-like and bright: glinting sequins defeat the multi-view matching,
-    # so there the mesh (and the shadows it casts) is what is wrong, not the lights that visibly
-    # reach them.
-    again = np.flatnonzero((fit.confidence == 0) & ~valid[pick].all(axis=1))
+    # Where the mesh's shadow rays leave too few lights for the fit, fit bright pixels with every
+    # light, and keep that fit where it is mirror-like: glinting sequins defeat the multi-view
+    # matching, so there the mesh (and the shadows it casts) is what is wrong, not the lights that
+    # visibly reach them.
+    bright = obs[pick].max(axis=(1, 2)) >= GLINT_PEAK * cfg.dark_level
+    again = np.flatnonzero((fit.confidence == 0) & ~valid[pick].all(axis=1) & bright)
     if len(again):
         sub = pick[again]
         refit = specular_ps.ps_specular(obs[sub], l[sub], irr[sub], None, view=view[sub], prior=prior[again],
                                         fallback=normal[sub], **kw)
         mirror = refit.specular.mean(axis=1) >= MIRROR_RATIO * refit.albedo.mean(axis=1)
-        mirror &= obs[sub].max(axis=(1, 2)) >= GLINT_PEAK * cfg.dark_level
         keep = again[mirror]
         for name in ("normal", "confidence", "albedo"):
             getattr(fit, name)[keep] = getattr(refit, name)[mirror]
