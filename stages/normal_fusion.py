@@ -32,10 +32,10 @@ MIRROR_RATIO = 50.0
 metal threads): there, the multi-view matching behind the mesh fails and its shadow rays are
 not trusted."""
 GLINT_PEAK = 10.0
-"""That every-light fit is kept only where the pixel's brightest observation is at least this many
-times `dark_level`: a glint stands out of the noise, while a pixel the mesh rightly shadows from
-most lights (the inside of a neck opening) is dim under all of them, and a lobe fitted to noise
-there would overrule a sound mesh normal."""
+"""`fit_lobes` refits a pixel with every light only where its brightest observation is at least
+this many times `dark_level`: a glint stands out of the noise, while a pixel the mesh rightly
+shadows from most lights (the inside of a neck opening) is dim under all of them, and a lobe
+fitted to noise there would overrule a sound mesh normal."""
 
 
 def olat_shots(capture, shots: list[dict]) -> list[tuple[int, str, np.ndarray]]:
