@@ -125,6 +125,10 @@ class NerfConfig:
     """Normals loss weight"""
     normal_bake_rel: float = option(0.0015)
     """Normal bake cell x diagonal; 0 off"""
+    surface_grid_rel: float = option(0.0015)
+    """Surface feature cell x diagonal; 0 off"""
+    surface_features: int = option(8)
+    """Features per surface cell"""
     w_temporal: float = option(0.01)
     """Temporal loss weight"""
     w_assign_entropy: float = option(1e-3)
@@ -163,7 +167,7 @@ class NerfConfig:
 
 class Nerf(Stage):
     name = "nerf"
-    version = "13"
+    version = "14"
     upstream = ("ingest", "sfm", "mesh", "normals")
     optional_upstream = ("normals",)
     config_class = NerfConfig
@@ -242,9 +246,12 @@ class Nerf(Stage):
             ctx.skip_substep("material codes", "the manifest lists no materials: one code for the whole garment")
         spec = prepare.field_spec(cfg, caster, half_width, margin, material_ids, len(train_patterns))
         bake = self._normal_bake(ctx, cfg, data, spec, caster.diagonal)
+        surface_keys = self._surface_cells(ctx, cfg, data, spec, caster.diagonal)
         model = GarmentField(spec, init)
         if bake is not None:
             model.set_normal_bake(*bake)
+        if surface_keys is not None:
+            model.set_surface_cells(surface_keys)
         s = prepare.settings_from_config(cfg, device)
         dyn = prepare.dynamic_lights(capture)
         if dyn is None:
@@ -415,6 +422,26 @@ class Nerf(Stage):
         ctx.say(f"normal bake: {len(keys)} cells of {cell * 1000:.2f} mm from {len(points)} training pixels "
                 f"(mean agreement {agree:.2f}) in {time.perf_counter() - t0:.1f} s")
         return torch.from_numpy(keys), torch.from_numpy(vectors)
+
+    @staticmethod
+    def _surface_cells(ctx, cfg: NerfConfig, data, spec, diagonal: float):
+        """The sorted keys of the surface feature grid's cells (`radiance.surface_grid`: those the
+        training pixels' mesh hits fall in) as a tensor with `spec` set for them, or None with the
+        reason said."""
+        import numpy as np
+        import torch
+        from .radiance import surface_grid
+
+        if cfg.surface_grid_rel <= 0:
+            ctx.skip_substep("surface grid", "surface_grid_rel is 0: the hash grid alone holds the texture")
+            return None
+        cell = cfg.surface_grid_rel * diagonal
+        points = (data.origins + data.t_hit[:, None] * data.dirs).numpy()
+        keys = surface_grid.occupied_cells(points, cell, np.asarray(spec.bbox_min, np.float64))
+        spec.surface_cell, spec.surface_cells = float(cell), int(len(keys))
+        spec.surface_features = int(cfg.surface_features)
+        ctx.say(f"surface grid: {len(keys)} cells of {cell * 1000:.2f} mm x {cfg.surface_features} features")
+        return torch.from_numpy(keys)
 
     @staticmethod
     def _check_config(cfg: NerfConfig) -> None:

@@ -4,10 +4,11 @@ The shell's centre is the mesh hit moved along the ray by a learned displacement
 (a coarse hash grid over the mesh points, zero at the start): the mesh is a few millimetres
 off the cloth, and without it every view would read the texture at a different cloth point.
 
-Per sample x (a few per ray, in a shell around the mesh): encoding (hash grid or sinusoidal) →
-density MLP → σ = trunc_exp(raw) and a geometry/texture feature h. Features are composited
-along the ray with the volume-rendering weights (deferred shading: the heads then run once per
-ray instead of once per sample, which is what makes the per-light shading affordable on the CPU).
+Per sample x (a few per ray, in a shell around the mesh): encoding (hash grid or sinusoidal,
+with the collision-free surface grid's features beside it, `surface_grid`) → density MLP →
+σ = trunc_exp(raw) and a geometry/texture feature h. Features are composited along the ray
+with the volume-rendering weights (deferred shading: the heads then run once per ray instead of
+once per sample, which is what makes the per-light shading affordable on the CPU).
 
 Per ray, from the composited feature h̄:
 - material: a softmax assignment a = softmax(A h̄) over the K material codes (one per manifest
@@ -36,6 +37,7 @@ from . import normal_bake
 from .encoding import FrequencyEncoding, HashGrid, sh_dim, sh_encode
 from .render import composite, interval_samples, shell_samples, trunc_exp
 from .shading import brdf_cos_local, light_geometry, tangent_frame
+from .surface_grid import SurfaceGrid
 
 
 @dataclass
@@ -77,6 +79,13 @@ class FieldSpec:
     mesh normal."""
     shading_cells: int = 0
     """Cells the normal bake holds (its buffers' size)."""
+    surface_cell: float = 0.0
+    """Cell side (world units) of the collision-free surface feature grid (`surface_grid`), whose
+    features join the hash grid's; 0: none."""
+    surface_cells: int = 0
+    """Cells the surface grid holds (its table's rows)."""
+    surface_features: int = 8
+    """Features per surface grid cell."""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -99,8 +108,11 @@ class GarmentField(nn.Module):
             self.encoder = FrequencyEncoding(spec.frequencies)
         else:
             raise ValueError(f"unknown encoding {spec.encoding!r}")
+        self.surface_grid = (SurfaceGrid(spec.surface_cells, spec.surface_features, spec.surface_cell)
+                        if spec.surface_cell > 0 else None)
         g, hdim, k, dm = spec.geo_features, spec.hidden, spec.n_materials, spec.material_dim
-        self.density_net = nn.Sequential(nn.Linear(self.encoder.out_dim, hdim), nn.ReLU(), nn.Linear(hdim, 1 + g))
+        enc_dim = self.encoder.out_dim + (self.surface_grid.out_dim if self.surface_grid is not None else 0)
+        self.density_net = nn.Sequential(nn.Linear(enc_dim, hdim), nn.ReLU(), nn.Linear(hdim, 1 + g))
         self.assign = nn.Linear(g, k)
         codes = material_init if material_init is not None else torch.randn(k, dm) * 0.1
         self.codes = nn.Parameter(codes.float().clone())
@@ -142,7 +154,10 @@ class GarmentField(nn.Module):
     def density(self, x: torch.Tensor, half_width: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """σ (n,) and feature h (n, G) at world points (n, 3)."""
         u = (x - self.bbox_min) / self.bbox_size
-        out = self.density_net(self.encoder(u))
+        enc = self.encoder(u)
+        if self.surface_grid is not None:
+            enc = torch.cat([enc, self.surface_grid(x, self.bbox_min).to(enc.dtype)], dim=-1)
+        out = self.density_net(enc)
         return trunc_exp(out[:, 0] + self.spec.density_bias), out[:, 1:]
 
     # -- per ray ----------------------------------------------------------------------------
@@ -221,6 +236,11 @@ class GarmentField(nn.Module):
         self.spec.shading_cells = int(keys.numel())
         self.shade_keys = keys.to(self.shade_keys.device, torch.int64)
         self.shade_vectors = vectors.to(self.shade_vectors.device, torch.float32)
+
+    def set_surface_cells(self, keys: torch.Tensor) -> None:
+        """Install the surface grid's sorted cell keys (`surface_grid.occupied_cells` on the grid
+        from `bbox_min`, cell `spec.surface_cell`, `spec.surface_cells` of them)."""
+        self.surface_grid.set_keys(keys)
 
     def base_normals(self, points: torch.Tensor, mesh_normals: torch.Tensor) -> torch.Tensor:
         """The normal the shading tilt starts from at surface points (R, 3): the normal bake's

@@ -170,8 +170,9 @@ def _lr_factor(step: int, steps: int, final: float) -> float:
 def make_optimizer(model: GarmentField, s: TrainSettings) -> torch.optim.Optimizer:
     # The displacement grid (`disp_encoder.`) learns at the MLPs' rate: at the hash tables' rate
     # a late jump of the surface cost one `small` run 1.5 dB (velvet 35.5 → 24.2 dB).
-    grid = [p for n, p in model.named_parameters() if n.startswith("encoder.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    tables = ("encoder.", "surface_grid.")
+    grid = [p for n, p in model.named_parameters() if n.startswith(tables)]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(tables)]
     groups = [{"params": rest, "lr": s.lr, "base_lr": s.lr}]
     if grid:
         groups.append({"params": grid, "lr": s.lr_grid, "base_lr": s.lr_grid, "eps": 1e-15})
