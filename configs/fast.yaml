@@ -13,8 +13,10 @@ mesh:
   voxel_rel: 0.007
   hull_resolution: 96
   refine_scale: 0
-# nerf: about 2 minutes of training on 2 cores: a smaller hash grid, half-size batches, fewer steps.
+# nerf: about 2 minutes of training on 2 cores: a smaller hash grid and no surface grid, half-size
+# batches, fewer steps.
 nerf:
+  surface_grid_rel: 0
   steps: 600
   samples: 2
   batch_rays: 2048

@@ -109,7 +109,7 @@ class GarmentField(nn.Module):
         else:
             raise ValueError(f"unknown encoding {spec.encoding!r}")
         self.surface_grid = (SurfaceGrid(spec.surface_cells, spec.surface_features, spec.surface_cell)
-                        if spec.surface_cell > 0 else None)
+                             if spec.surface_cell > 0 else None)
         g, hdim, k, dm = spec.geo_features, spec.hidden, spec.n_materials, spec.material_dim
         enc_dim = self.encoder.out_dim + (self.surface_grid.out_dim if self.surface_grid is not None else 0)
         self.density_net = nn.Sequential(nn.Linear(enc_dim, hdim), nn.ReLU(), nn.Linear(hdim, 1 + g))

@@ -2,10 +2,11 @@
 cell of a sparse voxel grid, read with trilinear interpolation between cell centres.
 
 The hash grid's fine levels are shared: on `small` the surface crosses about 456 k cells of the
-2.5 mm level and 1.5 M of the finest, against 2^16 rows a level, so the texture a pixel sees is
-the sum of the rows of 7-22 other places on the garment. This grid holds exactly the cells the
-training pixels' mesh hits fall in (sorted keys, looked up by binary search), so every cell's
-feature is its own. Its features are appended to the hash grid's before the density MLP.
+2.5 mm level and 1.5 M of the finest, against 2^16 rows a level, so each of their rows serves
+7-22 places on the garment. This grid holds exactly the cells the training pixels' mesh hits fall
+in (sorted keys; a point's 8 cells are found with one binary search in a table built from the
+keys), so every cell's feature is its own. Its features are appended to the hash grid's before
+the density MLP.
 """
 
 from __future__ import annotations

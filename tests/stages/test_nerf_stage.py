@@ -68,6 +68,8 @@ def test_tiny_nerf_trains_and_reports_every_metric(tiny_nerf, tiny_capture):
     skipped = {n["skipped"] for n in record["notes"]}
     assert "normal agreement" not in skipped  # the normals stage's maps are used
     assert "normal bake" not in skipped  # and baked onto the surface as the base shading normal
+    assert "surface grid" not in skipped  # the collision-free surface features, kept in the checkpoint
+    assert load_model(folder / "model.pt")[0].spec.surface_cells > 1000
 
 
 def _quarter_cam08(work, capture_dir, extra, pattern):
