@@ -26,6 +26,15 @@ def pack(ijk):
     return (a[..., 0] << (2 * _BITS)) | (a[..., 1] << _BITS) | a[..., 2]
 
 
+def cell_indices(points: np.ndarray, cell: float, origin, what: str) -> np.ndarray:
+    """Indices (N, 3) int64 of the cells of side `cell` from `origin` holding `points` (N, 3);
+    ValueError naming `what` when the cell is too small for `pack`'s ±2²⁰ range."""
+    ijk = np.floor((np.asarray(points, np.float64) - np.asarray(origin, np.float64)) / cell).astype(np.int64)
+    if len(ijk) and np.abs(ijk).max() >= _OFF:
+        raise ValueError(f"{what}: cell {cell:g} is too small for a scene this size")
+    return ijk
+
+
 def bake(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, side: np.ndarray, cell: float,
          origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(sorted keys (C,) int64, mean normals (C, 3) float32) of the cells of side `cell` (world
@@ -39,9 +48,7 @@ def bake(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, side: np.
     w = np.asarray(weights, np.float64)[keep]
     if len(p) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 3), np.float32)
-    ijk = np.floor((p - origin) / cell).astype(np.int64)
-    if np.abs(ijk).max() >= _OFF:
-        raise ValueError(f"normal bake: cell {cell:g} is too small for a scene this size")
+    ijk = cell_indices(p, cell, origin, "normal bake")
     keys, inv = np.unique(pack(ijk), return_inverse=True)
     acc = np.zeros((len(keys), 3))
     wsum = np.zeros(len(keys))

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from .encoding import _Gather
-from .normal_bake import _BITS, _CORNERS, _OFF, pack
+from .normal_bake import _BITS, _CORNERS, _OFF, cell_indices, pack
 
 
 def occupied_cells(points: np.ndarray, cell: float, origin: np.ndarray) -> np.ndarray:
@@ -27,10 +27,7 @@ def occupied_cells(points: np.ndarray, cell: float, origin: np.ndarray) -> np.nd
     p = p[np.isfinite(p).all(1)]
     if len(p) == 0:
         return np.zeros(0, np.int64)
-    ijk = np.floor((p - np.asarray(origin, np.float64)) / cell).astype(np.int64)
-    if np.abs(ijk).max() >= _OFF:
-        raise ValueError(f"surface grid: cell {cell:g} is too small for a scene this size")
-    return np.unique(pack(ijk))
+    return np.unique(pack(cell_indices(p, cell, origin, "surface grid")))
 
 
 def unpack(keys: np.ndarray) -> np.ndarray:
